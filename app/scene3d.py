@@ -1,0 +1,353 @@
+"""The 3D scene of the viewer: ground, ego car, boxes, camera frustums, LIDAR and the BEV heatmap in viser.
+
+The scene frame *is* the ego frame of the shown sample (x forward, y left, z up), so switching samples
+moves the world around a fixed car. Nodes are created once and updated in place when the sample
+changes; all boxes of a sample are one batched mesh (one node, not one per box).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+import viser
+
+from app.chat import escape_markdown
+from app.heatmap import TURBO
+from app.overlays import box_color
+from model.data.geometry import BevGrid, matrix_to_quat, yaw_to_quat
+from model.data.sample import Box3D, CameraView, Sample
+
+# Viser's image plane: pixel (u, v) of a W x H image drawn with (render_width, render_height) sits at
+# local ((u / W − 1/2)·render_width, (v / H − 1/2)·render_height, 0): columns along +x, rows along +y,
+# like OpenCV (client: a THREE.PlaneGeometry with a flipY texture, rotated by π about x).
+# For a BEV texture, row 0 (far front) must point to ego +x and column 0 (far left) to ego +y:
+# local +y -> ego −x, local +x -> ego −y, local +z -> ego −z (a proper rotation, det = +1).
+_R_EGO_FROM_BEV_IMAGE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+EGO_LENGTH_M, EGO_WIDTH_M = 4.08, 1.85  # NeuroNCAP's ego footprint
+EGO_REAR_OVERHANG_M = 1.0  # the ego origin is the rear axle, about a metre ahead of the rear bumper
+MAX_LIDAR_POINTS = 60_000  # a nuScenes sweep has ~35k; more only slows the browser
+HEATMAP_HEIGHT_M = 0.03  # just above the ground grid, so the texture never z-fights with it
+
+
+@dataclass(frozen=True)
+class ImagePose:
+    """Where a viser scene image goes: orientation, centre and rendered size (metres)."""
+
+    wxyz: np.ndarray  # (4,)
+    position: np.ndarray  # (3,)
+    render_width: float
+    render_height: float
+
+
+def heatmap_pose(grid: BevGrid, height: float = HEATMAP_HEIGHT_M) -> ImagePose:
+    """Pose of a flat BEV texture covering ``grid``'s extent with row 0 toward +x and col 0 toward +y."""
+    center = np.array([sum(grid.x_range) / 2, sum(grid.y_range) / 2, height])
+    return ImagePose(
+        wxyz=matrix_to_quat(_R_EGO_FROM_BEV_IMAGE),
+        position=center,
+        render_width=grid.y_range[1] - grid.y_range[0],  # image columns run along ego y
+        render_height=grid.x_range[1] - grid.x_range[0],  # image rows run along ego x
+    )
+
+
+def pick_box(boxes: Sequence[Box3D], ray_origin: np.ndarray, ray_dir: np.ndarray) -> int | None:
+    """Index of the nearest box the ray (ego frame) hits, or None. A ray starting inside a box hits it."""
+    if not boxes:
+        return None
+    origin = np.asarray(ray_origin, dtype=np.float64)
+    direction = np.asarray(ray_dir, dtype=np.float64)
+    norm = np.linalg.norm(direction)
+    if norm < 1e-12:
+        return None
+    direction = direction / norm
+    centers = np.stack([b.center_ego for b in boxes]).astype(np.float64)  # (N, 3)
+    half = np.stack([b.size_lwh for b in boxes]).astype(np.float64) / 2  # (N, 3)
+    yaws = np.array([b.yaw_ego for b in boxes])  # (N,)
+    c, s = np.cos(yaws), np.sin(yaws)
+    # The ray in each box's frame (rotate by −yaw about z around the centre): slab test on an AABB.
+    rel = origin - centers  # (N, 3)
+    o_box = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], axis=1)
+    d_box = np.stack([c * direction[0] + s * direction[1], -s * direction[0] + c * direction[1]], axis=1)
+    d_box = np.concatenate([d_box, np.full((len(boxes), 1), direction[2])], axis=1)  # (N, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d_box
+        t1, t2 = (-half - o_box) * inv, (half - o_box) * inv  # (N, 3)
+    # A ray parallel to a slab hits it only when its origin lies between the slab's planes.
+    parallel = np.abs(d_box) < 1e-12
+    inside_slab = np.abs(o_box) <= half
+    t_lo = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
+    t_hi = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
+    t_enter, t_exit = t_lo.max(axis=1), t_hi.min(axis=1)  # (N,)
+    hit = (t_enter <= t_exit) & (t_exit >= 0)
+    if not hit.any():
+        return None
+    t_hit = np.where(hit, np.maximum(t_enter, 0.0), np.inf)
+    return int(np.argmin(t_hit))
+
+
+def describe_box(box: Box3D) -> str:
+    """Markdown for the info panel: class, category, attributes, distance, speed, size (all escaped)."""
+    cls = box.detection_class or "other"
+    speed = box.speed
+    speed_text = "unknown" if not math.isfinite(speed) else f"{speed:.1f} m/s"
+    attributes = ", ".join(box.attributes) if box.attributes else "none"
+    l, w, h = (float(v) for v in box.size_lwh)
+    lines = [
+        f"**{escape_markdown(cls)}** ({escape_markdown(box.category)})",
+        f"- attributes: {escape_markdown(attributes)}",
+        f"- distance: {box.distance:.1f} m",
+        f"- speed: {escape_markdown(speed_text)}",
+        f"- size l×w×h: {l:.1f} × {w:.1f} × {h:.1f} m",
+    ]
+    if box.visibility:
+        lines.append(f"- visibility: {escape_markdown(box.visibility)}")
+    if box.num_lidar_pts:
+        lines.append(f"- LIDAR points: {box.num_lidar_pts}")
+    return "\n".join(lines)
+
+
+BoxClickCallback = Callable[[Box3D, "viser.ClientHandle | None"], None]
+
+
+class SceneView:
+    """The viewer's 3D scene for one viser server (shared scene) or one client (a tab's own scene).
+
+    Create it once; call ``show_sample`` to switch samples and ``set_heatmap`` after an answer. Every
+    node keeps its handle; updates mutate the handles inside one atomic message group.
+    """
+
+    def __init__(
+        self,
+        target: viser.ViserServer | viser.ClientHandle,
+        grid: BevGrid,
+        *,
+        on_box_click: BoxClickCallback | None = None,
+        frustum_image_width: int = 320,
+        root: str = "/bevlm",
+    ) -> None:
+        self._target = target
+        self._scene = target.scene
+        self._grid = grid
+        self._root = root.rstrip("/")
+        self._on_box_click = on_box_click
+        self._frustum_image_width = frustum_image_width
+        self._boxes: tuple[Box3D, ...] = ()
+        self._has_heatmap = False
+        self._has_lidar = False
+        self._show_boxes = self._show_heatmap = self._show_lidar = self._show_cameras = True
+
+        scene = self._scene
+        scene.set_up_direction("+z")
+        extent = max(grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0])
+        self.ground = scene.add_grid(
+            f"{self._root}/ground",
+            width=extent,
+            height=extent,
+            plane="xy",
+            cell_size=grid.cell_x,
+            section_size=10 * grid.cell_x,
+            position=(sum(grid.x_range) / 2, sum(grid.y_range) / 2, 0.0),
+        )
+        ego_vertices, ego_faces = _ego_mesh()
+        self.ego = scene.add_mesh_simple(
+            f"{self._root}/ego", ego_vertices, ego_faces, color=(60, 60, 70), flat_shading=True
+        )
+        cube = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+        # Created with one placeholder instance and hidden: a node must exist before it is updated.
+        self.boxes = scene.add_batched_meshes_simple(
+            f"{self._root}/boxes",
+            vertices=cube.vertices,
+            faces=cube.faces,
+            batched_wxyzs=np.array([[1.0, 0.0, 0.0, 0.0]]),
+            batched_positions=np.zeros((1, 3)),
+            batched_scales=np.ones((1, 3)),
+            batched_colors=np.array([[200, 200, 200]], dtype=np.uint8),
+            opacity=0.55,
+            flat_shading=True,
+            side="double",
+            lod="off",  # instance index = box index only without LOD copies; 12 triangles need no LOD
+            visible=False,
+        )
+        self.boxes.on_click(self._handle_box_click)
+        # One line per box from the top centre to the front edge: the heading at a glance.
+        self.headings = scene.add_line_segments(
+            f"{self._root}/headings", np.zeros((1, 2, 3)), (255, 255, 255), thickness=0.08, visible=False
+        )
+        pose = heatmap_pose(grid)
+        self.heatmap = scene.add_image(
+            f"{self._root}/heatmap",
+            np.zeros((2, 2, 4), dtype=np.uint8),
+            render_width=pose.render_width,
+            render_height=pose.render_height,
+            format="png",  # PNG keeps the alpha channel; JPEG would drop it
+            wxyz=pose.wxyz,
+            position=pose.position,
+            cast_shadow=False,
+            receive_shadow=False,
+            visible=False,
+        )
+        self.lidar = scene.add_point_cloud(
+            f"{self._root}/lidar", np.zeros((1, 3)), (0, 0, 0), point_size=0.06, visible=False
+        )
+        self.frustums: dict[str, viser.CameraFrustumHandle] = {}
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def shown_boxes(self) -> tuple[Box3D, ...]:
+        """The boxes of the current sample, in the batched mesh's instance order."""
+        return self._boxes
+
+    # -- updates ---------------------------------------------------------------------------
+
+    def show_sample(
+        self,
+        sample: Sample,
+        images: Mapping[str, np.ndarray] | None = None,
+        heatmap_rgba: np.ndarray | None = None,
+    ) -> None:
+        """Show ``sample``: boxes, camera frustums with ``images`` (loaded from disk when None; may carry
+        overlays), its LIDAR sweep when it has one, and the heatmap (hidden when None)."""
+        lidar_ego = sample.load_lidar_ego()
+        with self._target.atomic():
+            self._set_boxes(sample.boxes)
+            self._set_cameras(sample, images)
+            self._set_lidar(lidar_ego)
+            self.set_heatmap(heatmap_rgba)
+
+    def set_heatmap(self, heatmap_rgba: np.ndarray | None) -> None:
+        """Put an (h, w, 4) uint8 RGBA BEV texture (``heatmap.bev_to_rgba``) on the ground, or hide it."""
+        if heatmap_rgba is None:
+            self._has_heatmap = False
+        else:
+            rgba = np.asarray(heatmap_rgba)
+            if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
+                raise ValueError(f"heatmap texture must be (h, w, 4) uint8, got {rgba.dtype} {rgba.shape}")
+            self.heatmap.image = rgba
+            self._has_heatmap = True
+        self.heatmap.visible = self._has_heatmap and self._show_heatmap
+
+    def set_boxes_visible(self, visible: bool) -> None:
+        self._show_boxes = visible
+        self.boxes.visible = self.headings.visible = visible and bool(self._boxes)
+
+    def set_heatmap_visible(self, visible: bool) -> None:
+        self._show_heatmap = visible
+        self.heatmap.visible = visible and self._has_heatmap
+
+    def set_lidar_visible(self, visible: bool) -> None:
+        self._show_lidar = visible
+        self.lidar.visible = visible and self._has_lidar
+
+    def set_cameras_visible(self, visible: bool) -> None:
+        self._show_cameras = visible
+        for frustum in self.frustums.values():
+            frustum.visible = visible
+
+    def _set_boxes(self, boxes: Sequence[Box3D]) -> None:
+        self._boxes = tuple(boxes)
+        if self._boxes:
+            centers = np.stack([b.center_ego for b in self._boxes]).astype(np.float32)  # (N, 3)
+            sizes = np.stack([b.size_lwh for b in self._boxes]).astype(np.float32)  # (N, 3) = viser (x, y, z)
+            yaws = np.array([b.yaw_ego for b in self._boxes])  # (N,)
+            self.boxes.batched_positions = centers
+            self.boxes.batched_wxyzs = np.stack([yaw_to_quat(y) for y in yaws]).astype(np.float32)
+            self.boxes.batched_scales = sizes
+            self.boxes.batched_colors = np.array([box_color(b) for b in self._boxes], dtype=np.uint8)
+            top = centers.copy()
+            top[:, 2] += sizes[:, 2] / 2 + 0.02
+            front = top.copy()
+            front[:, 0] += np.cos(yaws) * sizes[:, 0] / 2
+            front[:, 1] += np.sin(yaws) * sizes[:, 0] / 2
+            self.headings.points = np.stack([top, front], axis=1)  # (N, 2, 3)
+        self.boxes.visible = self.headings.visible = self._show_boxes and bool(self._boxes)
+
+    def _set_cameras(self, sample: Sample, images: Mapping[str, np.ndarray] | None) -> None:
+        for name, frustum in self.frustums.items():
+            if name not in sample.cameras:
+                frustum.visible = False
+        for camera in sample.camera_list():
+            image = images.get(camera.name) if images is not None else camera.load_image()
+            thumb = None if image is None else self._thumbnail(image)
+            fov, aspect = _vertical_fov(camera), camera.width / camera.height
+            wxyz = matrix_to_quat(camera.T_ego_from_cam[:3, :3])
+            position = camera.T_ego_from_cam[:3, 3]
+            frustum = self.frustums.get(camera.name)
+            if frustum is None:
+                self.frustums[camera.name] = self._scene.add_camera_frustum(
+                    f"{self._root}/cameras/{camera.name}",
+                    fov=fov,
+                    aspect=aspect,
+                    scale=1.2,
+                    image=thumb,
+                    format="jpeg",
+                    jpeg_quality=80,
+                    wxyz=wxyz,
+                    position=position,
+                    visible=self._show_cameras,
+                )
+            else:
+                frustum.fov, frustum.aspect = fov, aspect
+                frustum.wxyz, frustum.position = wxyz, position
+                frustum.image = thumb
+                frustum.visible = self._show_cameras
+
+    def _thumbnail(self, image: np.ndarray) -> np.ndarray:
+        """Downscale for the frustum: the browser shows it a few hundred pixels wide at most."""
+        h, w = image.shape[:2]
+        if w <= self._frustum_image_width:
+            return image
+        new_h = max(1, round(h * self._frustum_image_width / w))
+        return cv2.resize(image, (self._frustum_image_width, new_h), interpolation=cv2.INTER_AREA)
+
+    def _set_lidar(self, lidar_ego: np.ndarray | None) -> None:
+        self._has_lidar = lidar_ego is not None and len(lidar_ego) > 0
+        if lidar_ego is not None and len(lidar_ego):
+            points = lidar_ego[:, :3]
+            if len(points) > MAX_LIDAR_POINTS:
+                # A fixed stride keeps the subsample the same on every redraw of a sample.
+                points = points[:: math.ceil(len(points) / MAX_LIDAR_POINTS)]
+            heights = np.clip((points[:, 2] + 2.0) / 6.0, 0.0, 1.0)  # colour by height, -2..4 m
+            self.lidar.points = points.astype(np.float32)
+            self.lidar.colors = TURBO.lut_rgb[np.round(heights * 255).astype(np.intp)]
+        self.lidar.visible = self._show_lidar and self._has_lidar
+
+    # -- picking ---------------------------------------------------------------------------
+
+    def _handle_box_click(self, event: viser.SceneNodePointerEvent) -> None:
+        box = self.box_of_click(event.instance_index, event.ray_origin, event.ray_direction)
+        if box is not None and self._on_box_click is not None:
+            self._on_box_click(box, event.client)
+
+    def box_of_click(
+        self, instance_index: int | None, ray_origin: Sequence[float], ray_direction: Sequence[float]
+    ) -> Box3D | None:
+        """The clicked box: the batched mesh's instance index when the client sends one, else a ray test."""
+        boxes = self._boxes  # one read: a sample switch on another thread swaps the tuple
+        if instance_index is not None and 0 <= instance_index < len(boxes):
+            return boxes[instance_index]
+        index = pick_box(boxes, np.asarray(ray_origin), np.asarray(ray_direction))
+        return None if index is None else boxes[index]
+
+
+def _vertical_fov(camera: CameraView) -> float:
+    """Vertical field of view (radians), which viser's frustum takes."""
+    fy = float(camera.K[1, 1])
+    return 2.0 * math.atan2(camera.height / 2.0, fy)
+
+
+def _ego_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """A simple car: body and cabin boxes, in the ego frame (origin at the rear axle on the ground)."""
+    body_x = EGO_LENGTH_M / 2 - EGO_REAR_OVERHANG_M
+    at = trimesh.transformations.translation_matrix
+    body = trimesh.creation.box(extents=(EGO_LENGTH_M, EGO_WIDTH_M, 0.9), transform=at((body_x, 0, 0.75)))
+    cabin_extents = (2.2, EGO_WIDTH_M - 0.15, 0.5)
+    cabin = trimesh.creation.box(extents=cabin_extents, transform=at((body_x - 0.3, 0, 1.45)))
+    car = trimesh.util.concatenate([body, cabin])
+    return np.asarray(car.vertices, dtype=np.float32), np.asarray(car.faces, dtype=np.uint32)
