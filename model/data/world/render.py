@@ -661,7 +661,9 @@ def _fill_quads(
     if not len(quads_global):
         return
     qc = view.to_cam(quads_global.reshape(-1, 3)).reshape(-1, 4, 3)
-    keep = (qc[..., 2].max(axis=1) >= _NEAR_GROUND) & (np.linalg.norm(qc[:, 0], axis=1) < 1.5 * MAX_RANGE_M)
+    # Cull by the nearest corner: a long solid line starts far away but runs right past the camera.
+    nearest = np.linalg.norm(qc, axis=2).min(axis=1)
+    keep = (qc[..., 2].max(axis=1) >= _NEAR_GROUND) & (nearest < 1.5 * MAX_RANGE_M)
     if normals_global is not None:
         normals_cam = normals_global @ view.R_cam_from_global.T
         keep &= np.einsum("ij,ij->i", normals_cam, qc[:, 0]) < 0
@@ -740,12 +742,17 @@ def _project_object(scene: _Scene, index: int, view: _View) -> _Projected | None
         return None
     in_front = verts[:, 2] >= _NEAR_OBJECT
     pix_verts = view.to_pixels(np.where(in_front[:, None], verts, 1.0))  # (V, 2)
-    # Clipping a convex polygon at the near plane adds at most one vertex: the padding has room for it.
-    K = mesh.polygons.shape[1]
+    # Clipping a convex polygon at the near plane adds at most one vertex, so one extra column (a repeat of
+    # the last vertex, which draws nothing new) gives every clipped face room.
     pix = pix_verts[mesh.polygons[front]]  # (F, K, 2)
+    pix = np.concatenate([pix, pix[:, -1:]], axis=1)  # (F, K + 1, 2)
+    K = pix.shape[1]
     valid = np.ones(len(front), dtype=bool)
     for k in np.flatnonzero(z_min < _NEAR_OBJECT):
-        clipped = _clip_near(verts[mesh.polygons[front[k]]], _NEAR_OBJECT)
+        # Faces are padded by repeating a vertex; drop the repeats so the clip sees the true polygon.
+        face = verts[mesh.polygons[front[k]]]
+        face = face[np.r_[True, np.any(face[1:] != face[:-1], axis=1)]]
+        clipped = _clip_near(face, _NEAR_OBJECT)
         if len(clipped) < 3:
             valid[k] = False
             continue
