@@ -166,3 +166,15 @@ def test_per_sensor_ego_poses_agree_with_devkit(tmp_path: Path) -> None:
     assert result.mismatches == []
     assert result.max_pixel_error < 1e-4
     assert result.boxes_compared > 50
+
+
+def test_generated_world_opens_in_devkit_and_projects_alike(tmp_path: Path) -> None:
+    """The demo-world generator's output, not just the builder: the devkit opens it and agrees."""
+    from model.data.world.__main__ import main as world_main
+
+    argv = ["--out", str(tmp_path), "--split", "demo", "--scenes", "1", "--seconds", "2", "--scale", "0.2"]
+    assert world_main([*argv, "--workers", "1", "--seed", "3", "--quiet"]) == 0
+    result = compare_with_devkit(tmp_path, "v1.0-demo")
+    assert result.mismatches == []
+    assert result.max_pixel_error < 1.0
+    assert sum(result.boxes_per_camera.values()) > 20, result.boxes_per_camera
