@@ -1,0 +1,245 @@
+"""Question-answer latency of BEVLM with SmolLM2 on this machine: prints one JSON object.
+
+    .venv/bin/python bench/qa_latency.py [--repeats 3] [--threads 2] [--skip-2500]
+
+Every answer is exactly ``--max-new-tokens`` long (``min_new_tokens``). Times are medians over
+``--repeats`` runs after one warm-up of each path (the first call in a process pays one-off allocation
+and kernel set-up: ``cold_first_answer_s``). ``encode_s`` runs the project's BEV encoder (default
+``BevEncoderConfig``, random weights: latency does not depend on the values) on six random images with
+the demo rig's calibration. Beside the model figures it measures the machine: fp32 matmul GFLOP/s and
+memory read bandwidth, and what prefill and decode achieve against them.
+
+``OMP_WAIT_POLICY`` defaults to PASSIVE here: with OpenMP threads spinning at barriers, a CPU shared
+with other busy processes made 2-thread decoding ~10x slower than 1 thread; passive waiting removes
+that. The run records the load average and idle CPU share it saw, and gives every figure again from
+process CPU seconds per thread (``cpu_s``): with ``--threads 1`` that is the wall time on a core of
+one's own, which other users' load barely moves; with more threads it is a lower bound (serial parts
+count once).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when the OpenMP runtime loads, with torch
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from model.lm.bevlm import BevLM, BevLmConfig  # noqa: E402
+from model.lm.llm import SmolLM2Spec, load_llm  # noqa: E402
+from model.lm.projector import ProjectorConfig  # noqa: E402
+
+QUESTION_1 = "Describe the scene around the ego car in detail."
+QUESTION_2 = "What actions could the ego vehicle take, and why?"
+
+
+def median_times(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median wall seconds and median process CPU seconds per thread of ``fn``."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append((time.process_time() - c0) / torch.get_num_threads())
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def cpu_times() -> tuple[int, int]:
+    """(idle, total) jiffies of all CPUs since boot, from /proc/stat."""
+    with open("/proc/stat") as f:
+        values = [int(v) for v in f.readline().split()[1:]]
+    return values[3] + values[4], sum(values)
+
+
+def machine_matmul_gflops(repeats: int) -> tuple[float, float]:
+    """fp32 GEMM at a prefill-like shape, (2048 x 576) @ (576 x 1536): GFLOP/s by wall and CPU time."""
+    a, b = torch.randn(2048, 576), torch.randn(576, 1536)
+    a @ b
+    flops = 10 * 2 * 2048 * 576 * 1536
+    wall, cpu = median_times(lambda: [a @ b for _ in range(10)], repeats)
+    return flops / wall / 1e9, flops / cpu / 1e9
+
+
+def machine_read_gbs(repeats: int) -> tuple[float, float]:
+    """Streaming read of 512 MB (larger than any cache), as decode reads the weights: GB/s."""
+    x = torch.ones(128 * 1024 * 1024)  # touched, so the pages are real
+    x.sum()
+    wall, cpu = median_times(x.sum, repeats)
+    return x.numel() * 4 / wall / 1e9, x.numel() * 4 / cpu / 1e9
+
+
+def camera_batch(image_hw: tuple[int, int]):
+    from model.bev.inputs import CameraBatch
+    from model.data.rig import make_rig
+    from model.data.sample import CAMERA_NAMES
+
+    h, w = image_hw
+    rig = make_rig(scale=w / 1600)
+    Ks, Ts = [], []
+    for name in CAMERA_NAMES:
+        cam = rig[name]
+        Ks.append(np.diag([w / cam.width, h / cam.height, 1.0]) @ cam.K)
+        Ts.append(cam.T_ego_from_cam)
+    g = torch.Generator().manual_seed(0)
+    return CameraBatch(
+        images=torch.randn(1, len(CAMERA_NAMES), 3, h, w, generator=g),
+        K=torch.from_numpy(np.stack(Ks)).float()[None],
+        T_ego_from_cam=torch.from_numpy(np.stack(Ts)).float()[None],
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-new-tokens", type=int, default=20)
+    parser.add_argument("--skip-2500", action="store_true", help="leave out the 2,500-token figures")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    r, n_new = args.repeats, args.max_new_tokens
+    out: dict[str, object] = {
+        "threads": args.threads,
+        "omp_wait_policy": os.environ["OMP_WAIT_POLICY"],
+        "repeats": r,
+        "max_new_tokens": n_new,
+    }
+    cpu_s: dict[str, float] = {}
+
+    def timed(key: str, fn: Callable[[], object]) -> float:
+        out[key], cpu_s[key] = median_times(fn, r)
+        return out[key]
+
+    idle0, total0 = cpu_times()
+    t0 = time.perf_counter()
+    llm = load_llm(SmolLM2Spec())
+    out["llm_load_s"] = time.perf_counter() - t0
+    out["llm"] = llm.name
+
+    try:
+        from model.bev.encoder import BevEncoder, BevEncoderConfig
+
+        enc_config = BevEncoderConfig()
+        torch.manual_seed(0)
+        encoder = BevEncoder(enc_config).eval()
+        batch = camera_batch(enc_config.image_hw)
+        channels, bev_hw = enc_config.embed_dim, (enc_config.grid.rows, enc_config.grid.cols)
+        out["encoder"] = f"BevEncoder {bev_hw[0]}x{bev_hw[1]}x{channels}, {enc_config.num_layers} layers"
+    except ImportError as e:  # the encoder is another part of the project
+        encoder, batch, channels, bev_hw = None, None, 128, (50, 50)
+        out["encoder"] = f"unavailable ({e}); encode_s is null"
+
+    model = BevLM(encoder, llm, BevLmConfig(bev_channels=channels, bev_hw=bev_hw))
+    out["bev_tokens"] = model.num_bev_tokens
+
+    @torch.no_grad()
+    def encode() -> torch.Tensor:
+        if encoder is None:
+            return torch.randn(1, channels, *bev_hw, generator=torch.Generator().manual_seed(0))
+        return model.encode(batch)
+
+    @torch.no_grad()
+    def first_answer():
+        prefix = model.prefill(model.tokens(encode()))
+        return prefix, model.answer(prefix, QUESTION_1, n_new, min_new_tokens=n_new)
+
+    t0 = time.perf_counter()
+    prefix, _ = first_answer()
+    out["cold_first_answer_s"] = time.perf_counter() - t0
+    if encoder is not None:
+        timed("encode_s", encode)
+    else:
+        out["encode_s"] = None
+    timed("first_answer_s", first_answer)
+    bev_tokens = model.tokens(encode()).detach()
+    followup = model.answer(prefix, QUESTION_2, n_new, min_new_tokens=n_new)
+    out["followup_tokens"] = len(followup.token_ids)
+    out["followup_text"] = followup.text
+    timed("followup_answer_s", lambda: model.answer(prefix, QUESTION_2, n_new, min_new_tokens=n_new))
+    timed("followup_no_capture_s", lambda: model.answer(prefix, QUESTION_2, n_new, False, n_new))
+    timed("reprefill_answer_s", lambda: model.answer(bev_tokens, QUESTION_2, n_new, min_new_tokens=n_new))
+    timed("prefill_bev_625_s", lambda: model.prefill(bev_tokens))
+    # Decode: the follow-up minus a one-token answer (the same question prefill), per extra token.
+    timed("one_token_followup_s", lambda: model.answer(prefix, QUESTION_2, 1, min_new_tokens=1))
+
+    if not args.skip_2500:
+        projector = ProjectorConfig(token_grid=(50, 50))
+        model_2500 = BevLM(None, llm, BevLmConfig(bev_channels=channels, bev_hw=bev_hw, projector=projector))
+        with torch.no_grad():
+            tokens_2500 = model_2500.tokens(encode())
+        prefix_2500 = model_2500.prefill(tokens_2500)  # warm-up
+        timed("prefill_bev_2500_s", lambda: model_2500.prefill(tokens_2500))
+        timed(
+            "followup_2500_s", lambda: model_2500.answer(prefix_2500, QUESTION_2, n_new, min_new_tokens=n_new)
+        )
+        timed(
+            "reprefill_2500_s",
+            lambda: model_2500.answer(tokens_2500, QUESTION_2, n_new, min_new_tokens=n_new),
+        )
+        # The paper's multi-view ViT input: 6 views x 3 tiles x 256 tokens = 4,608 image tokens (plus the
+        # same text around them), as one LLM prefill.
+        text = len(model.prefix_ids) - model.num_bev_tokens
+        hidden = llm.hidden_size
+        embeds = torch.randn(1, 4608 + text, hidden, generator=torch.Generator().manual_seed(0)) * 0.02
+
+        @torch.no_grad()
+        def prefill_4608() -> None:
+            llm.model.model(inputs_embeds=embeds, use_cache=True)
+
+        prefill_4608()
+        timed("prefill_image_4608_s", prefill_4608)
+
+    # Derived figures, from wall times and (cpu_s) from CPU times.
+    cfg = llm.model.config
+    layers, hidden, inter = cfg.num_hidden_layers, cfg.hidden_size, cfg.intermediate_size
+    kv_dim = cfg.num_key_value_heads * hidden // cfg.num_attention_heads
+    layer_params = 2 * hidden * hidden + 2 * hidden * kv_dim + 3 * hidden * inter
+    weight_bytes = (layers * layer_params + cfg.vocab_size * hidden) * 4  # fp32; lm_head read per token
+
+    def prefill_flops(length: int) -> float:  # weight matmuls + causal attention (QK^T and AV)
+        return 2.0 * layers * layer_params * length + 2.0 * layers * length * length * hidden
+
+    decode_steps = max(1, len(followup.token_ids) - 1)
+    for times in (out, cpu_s):
+        times["cache_speedup"] = times["reprefill_answer_s"] / times["followup_answer_s"]
+        times["decode_tokens_per_s"] = decode_steps / max(
+            1e-9, times["followup_answer_s"] - times["one_token_followup_s"]
+        )
+        times["decode_achieved_gbs"] = weight_bytes * times["decode_tokens_per_s"] / 1e9
+        times["prefill_625_achieved_gflops"] = (
+            prefill_flops(len(model.prefix_ids)) / times["prefill_bev_625_s"] / 1e9
+        )
+        if not args.skip_2500:
+            times["cache_speedup_2500"] = times["reprefill_2500_s"] / times["followup_2500_s"]
+            times["prefill_2500_achieved_gflops"] = (
+                prefill_flops(len(model_2500.prefix_ids)) / times["prefill_bev_2500_s"] / 1e9
+            )
+    for key in ("prefill_bev_2500_s", "followup_2500_s", "reprefill_2500_s", "prefill_image_4608_s"):
+        out.setdefault(key, None)
+    out["machine_matmul_gflops"], cpu_s["machine_matmul_gflops"] = machine_matmul_gflops(r)
+    out["machine_read_gbs"], cpu_s["machine_read_gbs"] = machine_read_gbs(r)
+    for times in (out, cpu_s):
+        times["decode_bound_tokens_per_s"] = times["machine_read_gbs"] * 1e9 / weight_bytes
+    idle1, total1 = cpu_times()
+    out["cpu_idle_share"] = (idle1 - idle0) / max(1, total1 - total0)  # < 0.1: others kept the cores busy
+    out["load_average_1min"] = os.getloadavg()[0]
+    out["cpu_s"] = cpu_s
+    print(json.dumps(_rounded(out), indent=1))
+
+
+def _rounded(value: object) -> object:
+    if isinstance(value, float):
+        return round(value, 4)
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return value
+
+
+if __name__ == "__main__":
+    main()
