@@ -1,0 +1,732 @@
+"""The training stages: what each one builds, trains, measures and exports.
+
+=========  ==================================================  =========================  ============
+stage      trains                                              loss                       --init
+=========  ==================================================  =========================  ============
+detect     backbone + BEV encoder + detection head             detection                  (none)
+align      downsampler + projector + <bev>/</bev> rows         LLM cross-entropy (QA)     detect
+distill    encoder + detection head (lr), projector (lr)       CE + detection, equal w.   align
+rand-aux   as distill, plus a random decoder in the LLM's      CE + detection             detect/align
+           place (trained)
+plan       planning head on the frozen BEV                     L1 on 6 waypoints          align/distill
+=========  ==================================================  =========================  ============
+
+Every stage's artifact is a ``model.lm.checkpoint`` directory (``model.safetensors`` + ``config.json``)
+with modules named ``encoder``, ``detection``, ``downsampler``, ``projector``, ``bev_markers``,
+``planner`` (those it has); its config is the run's whole :class:`TrainConfig` (keys ``model``,
+``plan``...) plus ``provenance`` (stage, data, init chain, command, steps, samples/s). ``plan`` keeps the
+modules of its init, so ``plan`` on the align output is the viewer's *baseline* and ``plan`` on the
+distill output its *distilled* model.
+
+The encoder's temporal input, wherever it is used (training, caching, validation): the previous key
+frame's BEV computed from that frame's own images without history, in eval mode, without gradients
+(BEVFormer's ``obtain_history_bev`` with a queue of one).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import shutil
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from transformers import AutoModelForCausalLM
+
+from model.bev.detection import DetectionHead, DetectionOutput, build_targets, detection_loss
+from model.bev.encoder import BevEncoder
+from model.bev.inputs import ego_motion, samples_to_batch
+from model.bev.planner import (
+    PlannerHead,
+    driving_command,
+    future_waypoints,
+    l2_errors,
+    planning_loss,
+    planning_metrics,
+)
+from model.data.drivelm import QA_CATEGORIES
+from model.lm.bevlm import BevLM, BevLmConfig
+from model.lm.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    CheckpointInfo,
+    LlmRef,
+    load_checkpoint,
+    read_checkpoint_info,
+    save_checkpoint,
+)
+from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm, state_dict_sha256
+from model.train.config import ConfigError, ModelConfig, TrainConfig, ValConfig, apply_overrides, config_diff
+from model.train.data import SplitItem, TrainSplit, select_qa, spread
+from model.train.loop import DistContext, ParamGroup, StepLoss
+
+STAGES: tuple[str, ...] = ("detect", "align", "distill", "rand-aux", "plan")
+PROJECTOR_MODULES = ("downsampler", "projector", "bev_markers")
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def bevlm_config(model: ModelConfig) -> BevLmConfig:
+    grid = model.encoder.grid
+    return BevLmConfig(
+        bev_channels=model.encoder.embed_dim, bev_hw=(grid.rows, grid.cols), projector=model.projector
+    )
+
+
+@contextlib.contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
+
+
+def encode_items(
+    encoder: BevEncoder, split: TrainSplit, items: list[SplitItem], model: ModelConfig, device: torch.device
+) -> Tensor:
+    """BEV features (B, C, rows, cols) of ``items`` in the encoder's current mode and grad mode.
+
+    With ``model.history``, items with a previous key frame get its BEV (own images, no history, eval,
+    no grad) aligned by ego motion; items and groups are encoded separately by whether they have one."""
+    hw = model.encoder.image_hw
+    samples = [split.sample(item.token) for item in items]
+    if not model.history:
+        return encoder(samples_to_batch(samples, hw).to(device))
+    with_prev = [i for i, item in enumerate(items) if item.prev_token is not None]
+    without = [i for i, item in enumerate(items) if item.prev_token is None]
+    out: list[Tensor | None] = [None] * len(items)
+    if without:
+        bev = encoder(samples_to_batch([samples[i] for i in without], hw).to(device))
+        for j, i in enumerate(without):
+            out[i] = bev[j]
+    if with_prev:
+        prevs = [split.sample(items[i].prev_token) for i in with_prev]  # type: ignore[arg-type]
+        with torch.no_grad(), eval_mode(encoder):
+            prev_bev = encoder(samples_to_batch(prevs, hw).to(device))  # (b, C, rows, cols)
+        motion = torch.stack([ego_motion(p, samples[i]) for p, i in zip(prevs, with_prev, strict=True)])
+        bev = encoder(
+            samples_to_batch([samples[i] for i in with_prev], hw).to(device),
+            prev_bev=prev_bev,
+            T_prev_ego_from_cur_ego=motion.to(device),
+        )
+        for j, i in enumerate(with_prev):
+            out[i] = bev[j]
+    return torch.stack(out)  # type: ignore[arg-type]
+
+
+class FrozenBev:
+    """A frozen encoder's BEV per sample token, computed once (eval mode, no grad) and kept."""
+
+    def __init__(
+        self, encoder: BevEncoder, split: TrainSplit, model: ModelConfig, device: torch.device, cache: bool
+    ):
+        self.encoder, self.split, self.model, self.device, self.cache = encoder, split, model, device, cache
+        self._store: dict[str, Tensor] = {}
+
+    @torch.no_grad()
+    def get(self, items: list[SplitItem]) -> Tensor:
+        missing = [item for item in items if item.token not in self._store]
+        if missing:
+            with eval_mode(self.encoder):
+                bev = encode_items(self.encoder, self.split, missing, self.model, self.device)
+            if not self.cache:
+                fresh = {item.token: bev[j] for j, item in enumerate(missing)}
+                return torch.stack([fresh[item.token] for item in items])
+            for j, item in enumerate(missing):
+                self._store[item.token] = bev[j]
+        return torch.stack([self._store[item.token] for item in items])
+
+
+def _named(prefix: str, module: nn.Module) -> list[tuple[str, nn.Parameter]]:
+    return [(f"{prefix}.{n}", p) for n, p in module.named_parameters() if p.requires_grad]
+
+
+def _freeze(module: nn.Module) -> None:
+    module.requires_grad_(False)
+    module.eval()
+
+
+def per_sample_detection(pred: DetectionOutput, samples_boxes: list, head: DetectionHead) -> list:
+    """Each sample's own detection losses (the batch loss normalises by the batch's peaks)."""
+    losses = []
+    for i, boxes in enumerate(samples_boxes):
+        targets = build_targets([boxes], head.config)
+        one = DetectionOutput(heatmap=pred.heatmap[i : i + 1], regression=pred.regression[i : i + 1])
+        losses.append(detection_loss(one, targets, head.config))
+    return losses
+
+
+def load_llm_for(model: ModelConfig) -> LoadedLlm:
+    return load_llm(llm_spec_from_arg(model.llm))
+
+
+# ---------------------------------------------------------------------------------------------
+# Init checkpoints
+
+
+def read_init(path: Path, config: TrainConfig, stage: str, needs: tuple[str, ...]) -> CheckpointInfo:
+    """The --init artifact: it must hold ``needs`` and have been trained with this run's encoder,
+    detection head and history setting, and with its projector and LLM when it has a projector that
+    this stage keeps (all but rand-aux)."""
+    info = read_checkpoint_info(path)
+    missing = [m for m in needs if m not in info.modules]
+    if missing:
+        raise ConfigError(f"{stage}: --init {path} lacks modules {missing} (it holds {list(info.modules)})")
+    saved = info.config if isinstance(info.config, dict) else {}
+    train_saved = {k: v for k, v in saved.items() if k != "provenance"}
+    init_config = apply_overrides(TrainConfig(), train_saved, f"{path}/{CONFIG_FILE}: config")
+    keys = ["encoder", "detection", "history"]
+    if "projector" in info.modules and stage != "rand-aux":
+        keys += ["projector", "llm"]
+    diffs = [
+        d
+        for key in keys
+        for d in config_diff(getattr(init_config.model, key), getattr(config.model, key), f"model.{key}.")
+    ]
+    if diffs:
+        raise ConfigError(f"{stage}: --init {path} was trained with another model config: {'; '.join(diffs)}")
+    return info
+
+
+def provenance_chain(init: CheckpointInfo | None) -> list[dict]:
+    if init is None:
+        return []
+    saved = init.config.get("provenance", {}) if isinstance(init.config, dict) else {}
+    return [*saved.get("chain", []), {k: v for k, v in saved.items() if k != "chain"}]
+
+
+def export_artifact(
+    out: Path, modules: dict[str, nn.Module], config: dict, llm: LoadedLlm | LlmRef | None
+) -> None:
+    """Write ``OUT/model.safetensors`` + ``OUT/config.json`` beside the run's other files.
+
+    ``save_checkpoint`` replaces whole directories, so the pair is written to a temporary sibling and
+    the two files are moved in: weights first, then the config holding their sha256, so a reader never
+    pairs a new config with old weights unnoticed."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
+    try:
+        save_checkpoint(tmp / "artifact", modules, config=config, llm=llm)
+        (out / CONFIG_FILE).unlink(missing_ok=True)
+        for name in (WEIGHTS_FILE, CONFIG_FILE):
+            (tmp / "artifact" / name).replace(out / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stages
+
+
+class _StageBase:
+    name: str
+    items: list[SplitItem]
+
+    def __init__(self, config: TrainConfig, split: TrainSplit, ctx: DistContext) -> None:
+        self.config, self.split, self.ctx, self.device = config, split, ctx, ctx.device
+
+    @property
+    def num_items(self) -> int:
+        return len(self.items)
+
+    def _items(self, slots) -> list[SplitItem]:
+        return [self.items[s.index] for s in slots]
+
+
+class DetectStage(_StageBase):
+    """Backbone + BEV encoder + detection head from scratch on every sample of the split."""
+
+    name = "detect"
+
+    def __init__(
+        self, config: TrainConfig, split: TrainSplit, ctx: DistContext, init: CheckpointInfo | None
+    ) -> None:
+        super().__init__(config, split, ctx)
+        self.encoder = BevEncoder(config.model.encoder).to(self.device)
+        self.detection = DetectionHead(config.model.detection).to(self.device)
+        self.init = init
+        if init is not None:  # continue from an earlier detect run
+            load_checkpoint(init.path, {"encoder": self.encoder, "detection": self.detection})
+        self.items = split.items
+        self.llm_ref: LoadedLlm | LlmRef | None = None
+
+    def param_groups(self) -> list[ParamGroup]:
+        optim = self.config.detect.optim
+        return [
+            ParamGroup(
+                "encoder",
+                _named("encoder", self.encoder) + _named("detection", self.detection),
+                optim.lr,
+                optim.weight_decay,
+            )
+        ]
+
+    def state_modules(self) -> dict[str, nn.Module]:
+        return {"encoder": self.encoder, "detection": self.detection}
+
+    export_modules = state_modules
+
+    def train_mode(self) -> None:
+        self.encoder.train()
+        self.detection.train()
+
+    def loss(self, slots) -> StepLoss:
+        items = self._items(slots)
+        bev = encode_items(self.encoder, self.split, items, self.config.model, self.device)
+        losses = per_sample_detection(
+            self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
+        )
+        total = torch.stack([loss.total for loss in losses]).sum()
+        return StepLoss(
+            total=total,
+            parts={
+                "loss": float(total.detach()),
+                "heatmap": sum(float(x.heatmap.detach()) for x in losses),
+                "regression": sum(float(x.regression.detach()) for x in losses),
+            },
+        )
+
+    @torch.no_grad()
+    def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
+        return validate_detection(
+            self.encoder,
+            self.detection,
+            split,
+            spread(split.items, val.max_samples),
+            self.config.model,
+            self.device,
+        )
+
+
+def validate_detection(
+    encoder: BevEncoder,
+    head: DetectionHead,
+    split: TrainSplit,
+    items: list[SplitItem],
+    model: ModelConfig,
+    device,
+) -> dict[str, float]:
+    heat, reg = [], []
+    with eval_mode(encoder), eval_mode(head), torch.no_grad():
+        for item in items:
+            bev = encode_items(encoder, split, [item], model, device)
+            (loss,) = per_sample_detection(head(bev), [split.sample(item.token).boxes], head)
+            heat.append(float(loss.heatmap))
+            reg.append(float(loss.regression))
+    return {
+        "det_heatmap": float(np.mean(heat)),
+        "det_regression": float(np.mean(reg)),
+        "det_loss": float(np.mean(heat) + np.mean(reg)),
+        "det_samples": len(items),
+    }
+
+
+class _QAStage(_StageBase):
+    """Shared by align, distill and rand-aux: a BevLM (without its own encoder) and a BEV source."""
+
+    categories: tuple[str, ...]
+    max_qa: int | None
+
+    def _qa_loss(self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots) -> tuple[list[Tensor], int]:
+        """Per-sample mean CE over each sample's packed QA (B, C, H, W BEV in); and the QA count."""
+        losses, n_qa = [], 0
+        for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
+            pairs = select_qa(
+                item.qa_in(self.categories), self.max_qa, self.config.seed, slot.epoch, item.token
+            )
+            tokens = bevlm.tokens(bev[j : j + 1])  # (1, N, hidden)
+            losses.append(bevlm.loss(tokens, [[p.question for p in pairs]], [[p.answer for p in pairs]]))
+            n_qa += len(pairs)
+        return losses, n_qa
+
+
+class AlignStage(_QAStage):
+    """Projector + <bev>/</bev> rows on QA of ``align.categories``; encoder and LLM frozen."""
+
+    name = "align"
+
+    def __init__(
+        self, config: TrainConfig, split: TrainSplit, ctx: DistContext, init: CheckpointInfo
+    ) -> None:
+        super().__init__(config, split, ctx)
+        self.init = init
+        self.llm = load_llm_for(config.model)
+        self.encoder = BevEncoder(config.model.encoder)
+        self.detection = DetectionHead(config.model.detection)
+        self.bevlm = BevLM(None, self.llm, bevlm_config(config.model))
+        loaded = {"encoder": self.encoder, "detection": self.detection}
+        has_projector = "projector" in init.modules  # re-aligning an aligned model
+        if has_projector:
+            loaded.update(self.bevlm.trainable_modules())
+        load_checkpoint(init.path, loaded, self.llm if has_projector else None)
+        self.encoder.to(self.device)
+        self.detection.to(self.device)
+        self.bevlm.to(self.device)
+        _freeze(self.encoder)
+        _freeze(self.detection)
+        self.bev = FrozenBev(self.encoder, split, config.model, self.device, config.align.cache_bev)
+        self.categories = config.align.categories
+        self.max_qa = config.align.max_qa_per_sample
+        self.items = split.with_qa(self.categories)
+        self.llm_ref = self.llm
+
+    def param_groups(self) -> list[ParamGroup]:
+        optim = self.config.align.optim
+        params = [p for name in PROJECTOR_MODULES for p in _named(name, self.bevlm.trainable_modules()[name])]
+        return [ParamGroup("projector", params, optim.lr, optim.weight_decay)]
+
+    def state_modules(self) -> dict[str, nn.Module]:
+        return dict(self.bevlm.trainable_modules())
+
+    def export_modules(self) -> dict[str, nn.Module]:
+        return {"encoder": self.encoder, "detection": self.detection, **self.bevlm.trainable_modules()}
+
+    def train_mode(self) -> None:
+        self.bevlm.train()
+
+    def loss(self, slots) -> StepLoss:
+        items = self._items(slots)
+        losses, n_qa = self._qa_loss(self.bevlm, self.bev.get(items), items, slots)
+        total = torch.stack(losses).sum()
+        return StepLoss(total=total, parts={"loss": float(total.detach()), "qa_per_sample": float(n_qa)})
+
+    def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
+        source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+        return validate_qa(self.bevlm, source.get, split, val, self.config.seed)
+
+
+def validate_qa(bevlm: BevLM, bev_of, split: TrainSplit, val: ValConfig, seed: int) -> dict[str, float]:
+    """Mean CE per QA category and overall (per sample and category, the token-mean over all its QA of
+    that category, packed; averaged over ``val.max_samples`` samples spread over the split),
+    and greedy yes/no accuracy on up to ``val.max_yes_no_per_sample`` "Yes."/"No." questions each."""
+    ce: dict[str, list[float]] = {c: [] for c in QA_CATEGORIES}
+    correct, asked = 0, 0
+    items = spread(split.with_qa(QA_CATEGORIES), val.max_samples)
+    with eval_mode(bevlm), torch.no_grad():
+        for item in items:
+            tokens = bevlm.tokens(bev_of([item]))  # (1, N, hidden)
+            for category in QA_CATEGORIES:
+                pairs = item.qa_in((category,))
+                if pairs:  # one packed sequence per category: its token-mean CE
+                    loss = bevlm.loss(tokens, [[p.question for p in pairs]], [[p.answer for p in pairs]])
+                    ce[category].append(float(loss))
+            yes_no = [p for p in item.qa if p.answer.strip().rstrip(".").lower() in ("yes", "no")]
+            if yes_no:
+                prefix = bevlm.prefill(tokens)
+                for pair in yes_no[: val.max_yes_no_per_sample]:
+                    reply = bevlm.answer(prefix, pair.question, max_new_tokens=4, capture_attention=False)
+                    want = pair.answer.strip().rstrip(".").lower()
+                    got = reply.text.strip().lower()
+                    correct += int(got.startswith(want))
+                    asked += 1
+    out: dict[str, float] = {f"qa_ce_{c}": float(np.mean(v)) for c, v in ce.items() if v}
+    everything = [x for v in ce.values() for x in v]
+    out["qa_ce"] = float(np.mean(everything)) if everything else math.nan
+    out["qa_sequences"] = len(everything)
+    out["yes_no_accuracy"] = correct / asked if asked else math.nan
+    out["yes_no_count"] = asked
+    out["qa_samples"] = len(items)
+    return out
+
+
+def random_decoder(llm: LoadedLlm, num_layers: int | None, seed: int) -> LoadedLlm:
+    """A randomly initialised causal LM of ``llm``'s architecture (optionally fewer layers) and tokenizer."""
+    config = copy.deepcopy(llm.model.config)
+    if num_layers is not None:
+        config.num_hidden_layers = num_layers
+        if getattr(config, "layer_types", None):
+            config.layer_types = list(config.layer_types)[:num_layers]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = AutoModelForCausalLM.from_config(config).float()
+    layers = config.num_hidden_layers
+    return LoadedLlm(
+        model=model,
+        tokenizer=llm.tokenizer,
+        name=f"random-{llm.name}-l{layers}-s{seed}",
+        content_hash=state_dict_sha256(model),
+    )
+
+
+class DistillStage(_QAStage):
+    """Semantic distillation: the encoder trained with the LLM's CE on ``distill.categories`` plus the
+    detection loss. With ``random_aux`` (the ``rand-aux`` stage) a randomly initialised decoder of the
+    LLM's architecture is trained in place of the frozen LLM, with a freshly initialised projector."""
+
+    def __init__(
+        self, config: TrainConfig, split: TrainSplit, ctx: DistContext, init: CheckpointInfo, random_aux: bool
+    ) -> None:
+        super().__init__(config, split, ctx)
+        self.name = "rand-aux" if random_aux else "distill"
+        self.random_aux = random_aux
+        self.init = init
+        llm = load_llm_for(config.model)
+        if random_aux:
+            aux = config.rand_aux
+            llm = random_decoder(llm, aux.num_layers, aux.init_seed)
+        self.llm = llm
+        self.encoder = BevEncoder(config.model.encoder)
+        self.detection = DetectionHead(config.model.detection)
+        self.bevlm = BevLM(None, llm, bevlm_config(config.model))
+        loaded: dict[str, nn.Module] = {"encoder": self.encoder, "detection": self.detection}
+        projector_modules = dict(self.bevlm.trainable_modules())
+        if "projector" in init.modules:
+            if random_aux:  # the init's projector targets the real LLM; load it into a throwaway copy
+                loaded.update({k: copy.deepcopy(v) for k, v in projector_modules.items()})
+            else:
+                loaded.update(projector_modules)
+        load_checkpoint(init.path, loaded, None if random_aux else llm)
+        if random_aux:
+            self.bevlm.llm.requires_grad_(True)
+        self.encoder.to(self.device)
+        self.detection.to(self.device)
+        self.bevlm.to(self.device)
+        d = config.distill
+        self.categories, self.max_qa = d.categories, d.max_qa_per_sample
+        self.items = split.with_qa(self.categories)
+        # A random decoder carries no LLM identity the viewer could check; its projector is not exported.
+        self.llm_ref = None if random_aux else self.llm
+
+    def param_groups(self) -> list[ParamGroup]:
+        d = self.config.distill
+        groups = [
+            ParamGroup(
+                "encoder",
+                _named("encoder", self.encoder) + _named("detection", self.detection),
+                d.optim.lr,
+                d.optim.weight_decay,
+            )
+        ]
+        projector_lr = self.config.rand_aux.projector_lr if self.random_aux else d.projector_lr
+        if projector_lr > 0:
+            modules = self.bevlm.trainable_modules()
+            params = [p for name in PROJECTOR_MODULES for p in _named(name, modules[name])]
+            groups.append(ParamGroup("projector", params, projector_lr, 0.0))
+        if self.random_aux:
+            groups.append(
+                ParamGroup(
+                    "decoder",
+                    _named("decoder", self.bevlm.llm),
+                    self.config.rand_aux.decoder_lr,
+                    d.optim.weight_decay,
+                )
+            )
+        return groups
+
+    def state_modules(self) -> dict[str, nn.Module]:
+        modules = {"encoder": self.encoder, "detection": self.detection, **self.bevlm.trainable_modules()}
+        if self.random_aux:
+            modules["decoder"] = self.bevlm.llm
+        return modules
+
+    def export_modules(self) -> dict[str, nn.Module]:
+        if self.random_aux:
+            return {"encoder": self.encoder, "detection": self.detection}
+        return {"encoder": self.encoder, "detection": self.detection, **self.bevlm.trainable_modules()}
+
+    def train_mode(self) -> None:
+        self.encoder.train()
+        self.detection.train()
+        self.bevlm.train()
+        if self.random_aux:
+            self.bevlm.llm.train()
+
+    def loss(self, slots) -> StepLoss:
+        d = self.config.distill
+        items = self._items(slots)
+        bev = encode_items(self.encoder, self.split, items, self.config.model, self.device)
+        qa_losses, n_qa = self._qa_loss(self.bevlm, bev, items, slots)
+        det_losses = per_sample_detection(
+            self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
+        )
+        qa = torch.stack(qa_losses)
+        det = torch.stack([x.total for x in det_losses])
+        total = (d.vqa_weight * qa + d.detection_weight * det).sum()
+        return StepLoss(
+            total=total,
+            parts={
+                "loss": float(total.detach()),
+                "qa_ce": float(qa.detach().sum()),
+                "detection": float(det.detach().sum()),
+                "qa_per_sample": float(n_qa),
+            },
+        )
+
+    def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
+        out = validate_detection(
+            self.encoder,
+            self.detection,
+            split,
+            spread(split.items, val.max_samples),
+            self.config.model,
+            self.device,
+        )
+        if not self.random_aux:
+            source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+            out.update(validate_qa(self.bevlm, source.get, split, val, self.config.seed))
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class PlanTarget:
+    waypoints: Tensor  # (T, 2) ego frame metres
+    valid: Tensor  # (T,) bool
+    command: int
+
+
+def plan_targets(split: TrainSplit, item: SplitItem, num_waypoints: int, threshold_m: float) -> PlanTarget:
+    sample = split.sample(item.token)
+    futures = [split.sample(t).T_global_from_ego for t in item.future_tokens]
+    waypoints, valid = future_waypoints(sample.T_global_from_ego, futures, num_waypoints)
+    command = driving_command(waypoints, valid, threshold_m)
+    return PlanTarget(torch.from_numpy(waypoints), torch.from_numpy(valid), int(command))
+
+
+class PlanStage(_StageBase):
+    """The planning head on the frozen encoder of ``--init``; the init's other modules ride along."""
+
+    name = "plan"
+
+    def __init__(
+        self, config: TrainConfig, split: TrainSplit, ctx: DistContext, init: CheckpointInfo
+    ) -> None:
+        super().__init__(config, split, ctx)
+        self.init = init
+        planner_cfg = config.plan.planner
+        if planner_cfg.in_channels != config.model.encoder.embed_dim:
+            raise ConfigError(
+                f"plan.planner.in_channels={planner_cfg.in_channels} must equal model.encoder.embed_dim="
+                f"{config.model.encoder.embed_dim}"
+            )
+        self.encoder = BevEncoder(config.model.encoder)
+        self.riders: dict[str, nn.Module] = {"encoder": self.encoder}
+        if "detection" in init.modules:
+            self.riders["detection"] = DetectionHead(config.model.detection)
+        llm = None
+        if "projector" in init.modules:
+            llm = load_llm_for(config.model)  # to shape the projector and markers, and check its hash
+            self.riders.update(BevLM(None, llm, bevlm_config(config.model)).trainable_modules())
+        unknown = set(init.modules) - set(self.riders)
+        if unknown:
+            raise ConfigError(f"plan: --init {init.path} holds modules {sorted(unknown)} plan cannot carry")
+        load_checkpoint(init.path, self.riders, llm)
+        self.llm_ref = init.llm
+        self.encoder.to(self.device)
+        _freeze(self.encoder)
+        self.planner = PlannerHead(planner_cfg).to(self.device)
+        self.bev = FrozenBev(self.encoder, split, config.model, self.device, config.plan.cache_bev)
+        self.items = [item for item in split.items if item.future_tokens]
+        if not self.items:
+            raise ConfigError(f"plan: no sample of {split.root} has a following key frame")
+        self._targets = {
+            item.token: plan_targets(split, item, planner_cfg.num_waypoints, planner_cfg.command_threshold_m)
+            for item in self.items
+        }
+
+    def param_groups(self) -> list[ParamGroup]:
+        optim = self.config.plan.optim
+        return [ParamGroup("planner", _named("planner", self.planner), optim.lr, optim.weight_decay)]
+
+    def state_modules(self) -> dict[str, nn.Module]:
+        return {"planner": self.planner}
+
+    def export_modules(self) -> dict[str, nn.Module]:
+        return {**self.riders, "planner": self.planner}
+
+    def train_mode(self) -> None:
+        self.planner.train()
+
+    def _batch(self, items: list[SplitItem], targets: dict[str, PlanTarget]):
+        t = [targets[item.token] for item in items]
+        return (
+            torch.stack([x.waypoints for x in t]).to(self.device),
+            torch.stack([x.valid for x in t]).to(self.device),
+            torch.tensor([x.command for x in t], device=self.device),
+        )
+
+    def loss(self, slots) -> StepLoss:
+        items = self._items(slots)
+        waypoints, valid, command = self._batch(items, self._targets)
+        pred = self.planner(self.bev.get(items), command)  # (B, T, 2)
+        losses = [
+            planning_loss(pred[i : i + 1], waypoints[i : i + 1], valid[i : i + 1]) for i in range(len(items))
+        ]
+        total = torch.stack(losses).sum()
+        errors = l2_errors(pred.detach(), waypoints)
+        l2 = float((errors * valid).sum(1).div(valid.sum(1).clamp(min=1)).sum())
+        return StepLoss(total=total, parts={"loss": float(total.detach()), "l2": l2})
+
+    @torch.no_grad()
+    def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
+        cfg = self.config.plan.planner
+        items = spread([item for item in split.items if item.future_tokens], val.max_samples)
+        targets = {
+            item.token: plan_targets(split, item, cfg.num_waypoints, cfg.command_threshold_m)
+            for item in items
+        }
+        source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+        errors, valids = [], []
+        with eval_mode(self.planner):
+            for item in items:
+                waypoints, valid, command = self._batch([item], targets)
+                pred = self.planner(source.get([item]), command)
+                errors.append(l2_errors(pred, waypoints).cpu().numpy())
+                valids.append(valid.cpu().numpy())
+        metrics = planning_metrics(np.concatenate(errors), np.concatenate(valids), cfg.dt_s)
+        return {**metrics, "plan_samples": len(items)}
+
+
+Stage = DetectStage | AlignStage | DistillStage | PlanStage
+
+# Modules each stage needs from --init (None: --init optional).
+INIT_NEEDS: dict[str, tuple[str, ...] | None] = {
+    "detect": None,
+    "align": ("encoder", "detection"),
+    "distill": ("encoder", "detection", *PROJECTOR_MODULES),
+    "rand-aux": ("encoder", "detection"),
+    "plan": ("encoder",),
+}
+
+
+def build_stage(
+    name: str, config: TrainConfig, split: TrainSplit, ctx: DistContext, init_path: Path | None
+) -> Stage:
+    if name not in STAGES:
+        raise ConfigError(f"unknown stage {name!r}; choose one of {STAGES}")
+    needs = INIT_NEEDS[name]
+    if init_path is None and needs is not None:
+        raise ConfigError(f"{name}: --init DIR is required (an artifact holding {list(needs)})")
+    init = (
+        read_init(init_path, config, name, needs or ("encoder", "detection"))
+        if init_path is not None
+        else None
+    )
+    if name == "detect":
+        return DetectStage(config, split, ctx, init)
+    assert init is not None
+    if name == "align":
+        return AlignStage(config, split, ctx, init)
+    if name in ("distill", "rand-aux"):
+        return DistillStage(config, split, ctx, init, random_aux=name == "rand-aux")
+    return PlanStage(config, split, ctx, init)
+
+
+def stage_settings(name: str, config: TrainConfig):
+    """(loop, optim) of a stage; rand-aux runs on the distill settings."""
+    section = {
+        "detect": config.detect,
+        "align": config.align,
+        "distill": config.distill,
+        "rand-aux": config.distill,
+    }.get(name, config.plan)
+    return section.loop, section.optim

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Trains the shipped checkpoints/baseline and checkpoints/distilled from scratch on generated data.
+# Each stage resumes where it stopped when rerun (--resume), so an interrupted run continues.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=.venv/bin/python
+TRAIN_SCENES=${TRAIN_SCENES:-3}
+CONFIG=${CONFIG:-checkpoints/train_config.json}
+export OMP_WAIT_POLICY=PASSIVE
+[ -d data/train/v1.0-train ] || $PY -m model.data.world --out data/train --split train --scenes "$TRAIN_SCENES"
+[ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val --scenes 1
+D="--data data/train --val data/val --config $CONFIG"
+stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished artifact
+  local name=$1 out=$2; shift 2
+  if [ -f "$out/model.safetensors" ] && [ ! -d "$out/train_state" ]; then echo "$name: $out done"; return; fi
+  resume=""; [ -d "$out" ] && resume="--resume"
+  $PY -m model.train "$name" $D --out "$out" $resume "$@"
+}
+stage detect runs/detect
+stage align runs/align --init runs/detect
+stage distill runs/distill --init runs/align
+stage plan checkpoints/baseline --init runs/align
+stage plan checkpoints/distilled --init runs/distill

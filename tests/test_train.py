@@ -1,0 +1,374 @@
+"""The training CLI end to end on a one-scene generated split with the tiny LLM: every stage, the
+artifacts they chain through, DDP against one process, resume after SIGKILL, and Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from model.bev.planner import Command, driving_command, future_waypoints
+from model.data.geometry import make_transform, rot_z
+from model.data.world.__main__ import main as generate_main
+from model.lm.checkpoint import read_checkpoint_info
+from model.train.__main__ import main as train_main
+from model.train.config import (
+    ConfigError,
+    OptimConfig,
+    TrainConfig,
+    apply_overrides,
+    config_to_dict,
+    load_config,
+    tiny_preset,
+)
+from model.train.loop import STATE_DIR, checkpoint_dirs, lr_factor
+
+REPO = Path(__file__).resolve().parents[1]
+PYTHON = sys.executable
+TORCHRUN = str(Path(sys.executable).with_name("torchrun"))
+
+
+@pytest.fixture(scope="module")
+def split_dir(tmp_path_factory) -> Path:
+    """One 3-second scene (6 key frames) at camera scale 0.1."""
+    out = tmp_path_factory.mktemp("split")
+    args = ["--out", str(out), "--split", "train", "--scenes", "1", "--seed", "0", "--scale", "0.1"]
+    assert generate_main([*args, "--seconds", "3", "--workers", "1", "--quiet"]) == 0
+    return out
+
+
+def train(stage: str, data: Path, out: Path, *extra: str) -> int:
+    return train_main([stage, "--preset", "tiny", "--data", str(data), "--out", str(out), *extra])
+
+
+def metrics(out: Path, stage: str) -> list[dict]:
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["stage"] == stage and "event" not in r]
+
+
+def weights(out: Path) -> dict[str, torch.Tensor]:
+    return load_file(out / "model.safetensors")
+
+
+def write_config(path: Path, data: dict) -> Path:
+    path.write_text(json.dumps(data))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Config
+
+
+def test_config_overrides_apply_on_the_preset_and_round_trip(tmp_path):
+    path = write_config(
+        tmp_path / "c.json",
+        {
+            "align": {"optim": {"lr": 0.01}},
+            "model": {"projector": {"downsample": "avg_pool", "token_grid": [2, 2]}},
+        },
+    )
+    config = load_config(path, tiny_preset())
+    assert config.align.optim.lr == 0.01
+    assert config.model.projector.downsample.value == "avg_pool"
+    assert config.model.projector.token_grid == (2, 2)
+    assert config.align.loop == tiny_preset().align.loop  # untouched keys keep the preset's values
+    assert apply_overrides(TrainConfig(), config_to_dict(config), "x") == config
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"align": {"optim": {"lrr": 1}}}, "align: optim: unknown key(s) ['lrr']"),
+        ({"detect": {"loop": {"global_batch": "4"}}}, "detect: loop: global_batch: expected an integer"),
+        ({"model": {"projector": {"downsample": "median"}}}, "'median' is not one of"),
+        ({"distill": {"categories": ["driving"]}}, "distill.categories must be a non-empty subset"),
+        ({"detect": {"loop": {"global_batch": 3, "micro_batch": 2}}}, "must be a positive multiple"),
+    ],
+)
+def test_config_errors_name_the_file_and_key(tmp_path, data, message):
+    path = write_config(tmp_path / "bad.json", data)
+    with pytest.raises(ConfigError) as e:
+        load_config(path, tiny_preset())
+    assert str(path) in str(e.value)
+    assert message in str(e.value)
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    optim = OptimConfig(lr=1.0, warmup_steps=4, min_lr_ratio=0.1)
+    factors = [lr_factor(step, 20, optim) for step in range(20)]
+    assert factors[:4] == [0.25, 0.5, 0.75, 1.0]
+    assert all(a >= b for a, b in zip(factors[3:], factors[4:], strict=False))
+    assert factors[-1] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 15 / 16)))
+
+
+def test_plan_targets_are_future_ego_positions_in_the_current_frame():
+    # The ego drives along global +y (yaw 90 deg) at 4 m/s: 2 m per key frame, straight ahead in its frame.
+    poses = [make_transform(rot_z(math.pi / 2), (10.0, 2.0 * k, 0.0)) for k in range(5)]
+    waypoints, valid = future_waypoints(poses[0], poses[1:], num_waypoints=6)
+    np.testing.assert_allclose(waypoints[:4], [[2, 0], [4, 0], [6, 0], [8, 0]], atol=1e-9)
+    assert valid.tolist() == [True] * 4 + [False] * 2
+    assert driving_command(waypoints, valid, 2.0) is Command.GO_STRAIGHT
+    left = np.array([[2.0, 0.5], [4.0, 2.5]], dtype=np.float32)
+    assert driving_command(left, np.array([True, True]), 2.0) is Command.TURN_LEFT
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage chain
+
+
+@pytest.fixture(scope="module")
+def chain(split_dir, tmp_path_factory) -> dict[str, Path]:
+    """detect -> align -> distill -> plan (on both) and rand-aux, two steps each, validated on the split."""
+    root = tmp_path_factory.mktemp("chain")
+    runs = {name: root / name for name in ("detect", "align", "distill", "rand-aux", "baseline", "distilled")}
+    val = ["--val", str(split_dir), "--steps", "2"]
+    assert train("detect", split_dir, runs["detect"], *val) == 0
+    assert train("align", split_dir, runs["align"], "--init", str(runs["detect"]), *val) == 0
+    assert train("distill", split_dir, runs["distill"], "--init", str(runs["align"]), *val) == 0
+    assert train("rand-aux", split_dir, runs["rand-aux"], "--init", str(runs["align"]), *val) == 0
+    assert train("plan", split_dir, runs["baseline"], "--init", str(runs["align"]), *val) == 0
+    assert train("plan", split_dir, runs["distilled"], "--init", str(runs["distill"]), *val) == 0
+    return runs
+
+
+def test_every_stage_trains_with_finite_losses_and_validates(chain):
+    stage_of = {"baseline": "plan", "distilled": "plan"}
+    for name, out in chain.items():
+        stage = stage_of.get(name, name)
+        records = metrics(out, stage)
+        assert [r["step"] for r in records] == [1, 2], name
+        assert all(math.isfinite(r["loss"]) for r in records), name
+        val = json.loads((out / "val.json").read_text())
+        assert val and all(math.isfinite(v) for v in val.values()), name
+    assert {"qa_ce", "yes_no_accuracy", "det_loss"} <= set(
+        json.loads((chain["distill"] / "val.json").read_text())
+    )
+    assert {"l2_at_1s", "l2_avg_1s"} <= set(json.loads((chain["baseline"] / "val.json").read_text()))
+
+
+def test_artifacts_hold_the_right_modules_and_frozen_parts_stay_frozen(chain):
+    projector = {"downsampler", "projector", "bev_markers"}
+    expected = {
+        "detect": {"encoder", "detection"},
+        "align": {"encoder", "detection", *projector},
+        "distill": {"encoder", "detection", *projector},
+        "rand-aux": {"encoder", "detection"},  # the random decoder's projector is no use to the real LLM
+        "baseline": {"encoder", "detection", *projector, "planner"},
+        "distilled": {"encoder", "detection", *projector, "planner"},
+    }
+    for name, modules in expected.items():
+        info = read_checkpoint_info(chain[name])
+        assert set(info.modules) == modules, name
+        assert info.config["provenance"]["stage"] == ("plan" if name in ("baseline", "distilled") else name)
+    assert read_checkpoint_info(chain["baseline"]).llm is not None
+    assert len(read_checkpoint_info(chain["distilled"]).config["provenance"]["chain"]) == 3
+
+    def encoder(name: str) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in weights(chain[name]).items() if k.startswith("encoder.")}
+
+    def same(a: dict, b: dict) -> bool:
+        return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same(encoder("detect"), encoder("align"))  # align trains only the projector
+    assert same(encoder("align"), encoder("baseline"))  # plan trains only the planner
+    assert same(encoder("distill"), encoder("distilled"))
+    assert not same(encoder("align"), encoder("distill"))  # distillation changed the encoder
+    assert not same(encoder("align"), encoder("rand-aux"))
+
+
+def test_plan_needs_an_init_with_an_encoder(split_dir, tmp_path, capsys):
+    assert train("plan", split_dir, tmp_path / "plan") == 2
+    assert "--init DIR is required" in capsys.readouterr().err
+
+
+def test_an_init_trained_with_another_encoder_is_refused(split_dir, chain, tmp_path, capsys):
+    config = write_config(tmp_path / "c.json", {"model": {"history": False}})
+    args = ["--init", str(chain["detect"]), "--config", str(config)]
+    assert train("align", split_dir, tmp_path / "align", *args) == 2
+    assert "model.history: True != False" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning on a repeated batch
+
+
+def test_detect_loss_decreases_on_a_repeated_batch(split_dir, tmp_path):
+    config = write_config(
+        tmp_path / "c.json",
+        {
+            "data": {"max_samples": 2},  # global batch 2 = the whole split: every step sees the same batch
+            "detect": {
+                "loop": {"epochs": 100, "checkpoint_every": 100},
+                "optim": {"lr": 0.003, "schedule": "constant"},
+            },
+        },
+    )
+    assert train("detect", split_dir, tmp_path / "run", "--config", str(config), "--steps", "12") == 0
+    losses = [r["loss"] for r in metrics(tmp_path / "run", "detect")]
+    assert sum(losses[-3:]) < 0.9 * sum(losses[:3])
+
+
+def test_align_loss_decreases_on_a_repeated_batch(split_dir, chain, tmp_path):
+    config = write_config(
+        tmp_path / "c.json",
+        {
+            "data": {"max_samples": 2},
+            # One QA per sample (behavior), all of it every step: a fixed batch.
+            "align": {
+                "categories": ["behavior"],
+                "max_qa_per_sample": None,
+                "loop": {"epochs": 100, "checkpoint_every": 100},
+                "optim": {"lr": 0.01, "schedule": "constant"},
+            },
+        },
+    )
+    out = tmp_path / "run"
+    assert (
+        train(
+            "align", split_dir, out, "--init", str(chain["detect"]), "--config", str(config), "--steps", "12"
+        )
+        == 0
+    )
+    losses = [r["loss"] for r in metrics(out, "align")]
+    assert sum(losses[-3:]) < 0.8 * sum(losses[:3])
+
+
+# ---------------------------------------------------------------------------------------------
+# Distributed and interrupted runs
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "PYTHONPATH": str(REPO)}
+
+
+def test_ddp_two_processes_match_one_process(split_dir, chain, tmp_path):
+    """Two gloo processes, each half of the global batch, give the weights one process gets."""
+    common = ["--preset", "tiny", "--data", str(split_dir), "--init", str(chain["align"]), "--steps", "3"]
+    ddp = subprocess.run(
+        [
+            TORCHRUN,
+            "--standalone",
+            "--nproc_per_node=2",
+            "-m",
+            "model.train",
+            "distill",
+            *common,
+            "--out",
+            str(tmp_path / "ddp"),
+        ],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    assert train_main(["distill", *common, "--out", str(tmp_path / "one")]) == 0
+    a, b = weights(tmp_path / "ddp"), weights(tmp_path / "one")
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-5, msg=key)
+    assert (
+        json.loads((tmp_path / "ddp" / "config.json").read_text())["config"]["provenance"]["world_size"] == 2
+    )
+
+
+def _start_detect(split_dir: Path, out: Path, steps: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            PYTHON,
+            "-m",
+            "model.train",
+            "detect",
+            "--preset",
+            "tiny",
+            "--data",
+            str(split_dir),
+            "--out",
+            str(out),
+            "--steps",
+            str(steps),
+        ],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, out: Path, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not checkpoint_dirs(out):
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.02)
+
+
+STEPS = 12  # long enough that a run cannot finish between its first checkpoint (step 2) and the signal
+
+
+def test_resume_after_sigkill_continues_and_equals_an_uninterrupted_run(split_dir, tmp_path, capsys):
+    out = tmp_path / "killed"
+    proc = _start_detect(split_dir, out, STEPS)
+    _wait_for_checkpoint(proc, out)
+    proc.kill()
+    proc.wait()
+    assert not (out / "model.safetensors").exists()
+    saved_step = checkpoint_dirs(out)[0][0]
+    assert 0 < saved_step < STEPS
+    # What a kill in the middle of a later save leaves: a temp folder and a torn newer checkpoint.
+    (out / STATE_DIR / ".tmp-step-00000099-x").mkdir()
+    torn = out / STATE_DIR / "step-00000099"
+    torn.mkdir()
+    (torn / "state.json").write_text("{")
+
+    assert train("detect", split_dir, out, "--steps", str(STEPS), "--resume") == 0
+    err = capsys.readouterr().err
+    assert "skipping unreadable checkpoint" in err
+    assert f"(step {saved_step} of {STEPS})" in err
+    records = metrics(out, "detect")
+    assert [r["step"] for r in records] == list(range(1, STEPS + 1))  # nothing lost, nothing twice
+    assert not (out / STATE_DIR).exists()  # a finished run keeps only its artifact
+
+    assert train("detect", split_dir, tmp_path / "straight", "--steps", str(STEPS)) == 0
+    a, b = weights(out), weights(tmp_path / "straight")
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=1e-6, msg=key)
+
+
+def test_sigint_saves_a_checkpoint_and_exits_cleanly(split_dir, tmp_path):
+    out = tmp_path / "interrupted"
+    proc = _start_detect(split_dir, out, STEPS)
+    _wait_for_checkpoint(proc, out)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGINT, err[-3000:]
+    assert "Traceback" not in err
+    assert "stopped at step" in err
+    assert not (out / "model.safetensors").exists()
+    stopped = checkpoint_dirs(out)[0][0]
+    state = json.loads((checkpoint_dirs(out)[0][1] / "state.json").read_text())
+    assert state["step"] == stopped and max(r["step"] for r in metrics(out, "detect")) == stopped
+    with pytest.raises(SystemExit, match="pass --resume"):  # a plain rerun would overwrite the run
+        train("detect", split_dir, out, "--steps", str(STEPS))
+    assert train("detect", split_dir, out, "--steps", str(STEPS), "--resume") == 0
+    assert (out / "model.safetensors").is_file()
+
+
+def test_a_finished_out_is_not_trained_over(split_dir, chain, capsys):
+    before = weights(chain["detect"])
+    assert train("detect", split_dir, chain["detect"], "--steps", "2") == 2
+    assert "holds a finished artifact" in capsys.readouterr().err
+    after = weights(chain["detect"])
+    assert all(torch.equal(before[k], after[k]) for k in before)
