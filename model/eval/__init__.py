@@ -1,0 +1,11 @@
+"""Evaluation: the paper's metrics, baselines and tables as pure functions (no training or I/O loops).
+
+- ``metrics``: yes/no parsing, binary scores (accuracy, precision, recall, F1), per-class reports;
+- ``existence``: existence questions parsed back to (class, status, view) and the paper's ±51.2 m filter;
+- ``language``: BLEU/ROUGE-L/METEOR/CIDEr through pycocoevalcap, DriveLM's submission format and its
+  official accuracy and coordinate-match scores;
+- ``ego3d_eval``: Ego3D MCQ accuracy per category and numeric distance L1;
+- ``planning``: open-loop L2 (both conventions), collision rate, NeuroNCAP score and its aggregation;
+- ``baselines``: majority class, region-masked linear probe, detection rule;
+- ``tables``: markdown tables in the paper's layouts, next to the paper's numbers.
+"""
