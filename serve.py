@@ -1,23 +1,186 @@
-"""BEVLM Viewer entry point. The viewer itself (issue 5) is not built yet: for now this prepares the
-demo world the viewer will open and says so."""
+"""BEVLM Viewer: browse driving scenes, ask BEVLM about them, see where it looked, compare the
+baseline and distilled encoders.
+
+    python serve.py                      # the demo world (generated on first start) + checkpoints/
+    python serve.py --dataroot DIR --version v1.0-mini --drivelm QA.json --llm PATH/TO/HF/MODEL
+
+A bad option or path prints one line saying what to fix and exits with code 2.
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
+import threading
 from pathlib import Path
+
+# Passive OpenMP waits: with spinning threads, 2-thread decoding on a busy CPU measured ~10x slower.
+# Must be set before torch loads its OpenMP runtime.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from app.config import (  # noqa: E402
+    DEFAULT_BASELINE,
+    DEFAULT_DISTILLED,
+    DEFAULT_HOST,
+    DEFAULT_PORT,
+    DEMO_DATAROOT,
+    ConfigError,
+    ServeConfig,
+    is_loopback,
+    resolve_dataset,
+)
+
+EXIT_USAGE = 2
+
+
+def parse_args(argv: list[str] | None) -> ServeConfig:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--dataroot",
+        type=Path,
+        default=DEMO_DATAROOT,
+        help="nuScenes-format dataset (default: the demo world)",
+    )
+    parser.add_argument("--version", help="nuScenes version folder, e.g. v1.0-mini (default: the only one)")
+    parser.add_argument(
+        "--drivelm", type=Path, help="DriveLM QA file (default: the only *drivelm*.json in the dataroot)"
+    )
+    parser.add_argument(
+        "--baseline", type=Path, help=f"baseline checkpoint directory (default: {DEFAULT_BASELINE})"
+    )
+    parser.add_argument(
+        "--distilled", type=Path, help=f"distilled checkpoint directory (default: {DEFAULT_DISTILLED})"
+    )
+    parser.add_argument(
+        "--llm", default="smollm2", help="smollm2 | tiny | path to a Hugging Face model directory"
+    )
+    parser.add_argument("--host", default=DEFAULT_HOST, help=f"address to listen on (default {DEFAULT_HOST})")
+    parser.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0 = any free one)"
+    )
+    parser.add_argument("--max-new-tokens", type=int, default=32, help="longest answer, in tokens")
+    parser.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1), help="torch CPU threads")
+    args = parser.parse_args(argv)
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port {args.port}: must be between 0 and 65535")
+    if args.max_new_tokens < 1 or args.threads < 1:
+        raise ConfigError("--max-new-tokens and --threads must be >= 1")
+    return ServeConfig(
+        dataroot=args.dataroot,
+        version=args.version,
+        drivelm=args.drivelm,
+        baseline=args.baseline or DEFAULT_BASELINE,
+        distilled=args.distilled or DEFAULT_DISTILLED,
+        baseline_given=args.baseline is not None,
+        distilled_given=args.distilled is not None,
+        llm=args.llm,
+        host=args.host,
+        port=args.port,
+        max_new_tokens=args.max_new_tokens,
+        threads=args.threads,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--dataroot", type=Path, default=Path("data/demo"), help="nuScenes-format dataset")
-    args = parser.parse_args(argv)
-    from model.data.world.generate import ensure_demo
-
-    root = ensure_demo(args.dataroot)
-    print(f"demo world ready at {root}")
-    print("the interactive viewer is not built yet (issue 5); nothing to serve.")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        config = parse_args(argv)
+        server, backend = start(config)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    port = server.get_port()
+    if config.port not in (0, port):
+        print(f"note: port {config.port} is in use; serving on {port} instead", file=sys.stderr)
+    url = f"http://{'127.0.0.1' if config.host in ('0.0.0.0', '::') else config.host}:{port}"
+    print(f"BEVLM Viewer ready: {url}  (Ctrl-C to stop)", flush=True)
+    stop = threading.Event()
+    try:
+        stop.wait()
+    except KeyboardInterrupt:
+        print("stopping…")
+    finally:
+        server.stop()
+        backend.close()
     return 0
+
+
+def start(config: ServeConfig):
+    """Prepare data and models and start serving; ConfigError for anything the user must fix."""
+    if not is_loopback(config.host):
+        print(
+            f"warning: --host {config.host} is not a loopback address: anyone who can reach this machine "
+            "can use the viewer and its compute",
+            file=sys.stderr,
+        )
+    if config.is_demo:  # generated on first start (with a progress bar); a no-op once complete
+        try:
+            from model.data.world.generate import ensure_demo
+        except ImportError as e:
+            raise ConfigError(f"the demo-world generator is not available ({e}); pass --dataroot") from e
+        ensure_demo(config.dataroot)
+    paths = resolve_dataset(config.dataroot, config.version, config.drivelm)
+
+    import torch  # after argument checks: a typo should not wait for torch to import
+
+    torch.set_num_threads(config.threads)
+    from app.models import ModelLoadError, load_models
+    from app.session import Backend
+    from model.data.sample import DataError
+    from model.lm.llm import llm_spec_from_arg, load_llm
+    from model.train.config import ModelConfig
+
+    try:
+        spec = llm_spec_from_arg(config.llm)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    print(f"loading the LLM ({config.llm})…", flush=True)
+    try:
+        llm = load_llm(spec)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"--llm {config.llm}: {e}") from e
+    required = frozenset(
+        name
+        for name, given in (("baseline", config.baseline_given), ("distilled", config.distilled_given))
+        if given
+    )
+    try:
+        models = load_models(
+            llm,
+            {"baseline": config.baseline, "distilled": config.distilled},
+            ModelConfig(llm=config.llm),
+            required,
+        )
+    except ModelLoadError as e:
+        raise ConfigError(str(e)) from e
+    for warning in models.warnings:
+        print(warning, file=sys.stderr)
+    try:
+        backend = Backend.open(
+            paths,
+            models,
+            max_new_tokens=config.max_new_tokens,
+            queue_size=config.queue_size,
+            cache_entries=config.cache_entries,
+        )
+    except DataError as e:
+        raise ConfigError(f"--dataroot {paths.dataroot}: {e}") from e
+
+    import viser
+
+    from app.panels import attach
+
+    try:
+        server = viser.ViserServer(host=config.host, port=config.port, label="BEVLM Viewer", verbose=False)
+    except OSError as e:
+        backend.close()
+        raise ConfigError(f"--host {config.host}: cannot listen there ({e.strerror or e})") from e
+    attach(server, backend)
+    return server, backend
 
 
 if __name__ == "__main__":

@@ -68,7 +68,8 @@ class Conversation:
             for reply in turn.replies:
                 verdict = "" if reply.correct is None else (" ✅" if reply.correct else " ❌")
                 faith = "" if reply.faithfulness is None else f" _(faithfulness {reply.faithfulness:+.2f})_"
-                parts.append(f"**{escape_markdown(reply.model_name)}:** {escape_markdown(reply.text)}{verdict}{faith}")
+                name, text = escape_markdown(reply.model_name), escape_markdown(reply.text)
+                parts.append(f"**{name}:** {text}{verdict}{faith}")
             if turn.ground_truth is not None:
                 parts.append(f"_ground truth:_ {escape_markdown(turn.ground_truth)}")
             parts.append("---")

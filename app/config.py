@@ -1,0 +1,95 @@
+"""What the viewer serves: the dataset, the QA file, the two checkpoints, the LLM, and where it listens.
+
+``serve.py`` fills a :class:`ServeConfig` from the command line; :func:`resolve_dataset` turns the
+optional ``version`` / ``drivelm`` into concrete paths the way the training CLI finds them (the only
+version folder holding ``sample.json``; the only top-level ``*.json`` naming "drivelm").
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEMO_DATAROOT = REPO_ROOT / "data" / "demo"
+CHECKPOINTS = REPO_ROOT / "checkpoints"
+DEFAULT_BASELINE = CHECKPOINTS / "baseline"
+DEFAULT_DISTILLED = CHECKPOINTS / "distilled"
+DEFAULT_HOST = "127.0.0.1"  # loopback: the demo is not meant to be reachable from the network
+DEFAULT_PORT = 8080
+
+
+class ConfigError(ValueError):
+    """A command-line value that cannot work; the message says what to fix."""
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    dataroot: Path = DEMO_DATAROOT
+    version: str | None = None  # nuScenes version folder; None: the only one under dataroot
+    drivelm: Path | None = None  # DriveLM QA file; None: the only *drivelm*.json at the top of dataroot
+    baseline: Path = DEFAULT_BASELINE
+    distilled: Path = DEFAULT_DISTILLED
+    llm: str = "smollm2"  # "smollm2", "tiny", or a local Hugging Face model directory
+    host: str = DEFAULT_HOST
+    port: int = DEFAULT_PORT
+    # Missing checkpoints at these paths are expected before training (issue 4) and give random
+    # weights with a warning; a missing path the user typed is an error.
+    baseline_given: bool = False
+    distilled_given: bool = False
+    max_new_tokens: int = 32
+    cache_entries: int = 8  # (model, sample) BEV-prefix entries kept in memory
+    queue_size: int = 4  # pending model jobs before "busy"
+    threads: int = 2  # torch CPU threads
+
+    @property
+    def is_demo(self) -> bool:
+        """The default dataroot, which serve.py generates when it is missing."""
+        return self.dataroot.resolve() == DEMO_DATAROOT.resolve()
+
+
+@dataclass(frozen=True)
+class DatasetPaths:
+    dataroot: Path
+    version: str
+    drivelm: Path | None  # None: browse without ground-truth QA
+
+
+def resolve_dataset(dataroot: Path, version: str | None, drivelm: Path | None) -> DatasetPaths:
+    """Concrete version and QA file for ``dataroot``; ConfigError naming the option to fix."""
+    if not dataroot.is_dir():
+        raise ConfigError(f"--dataroot {dataroot}: no such directory")
+    if version is None:
+        found = sorted(p.name for p in dataroot.iterdir() if (p / "sample.json").is_file())
+        if len(found) != 1:
+            what = "no folder holding sample.json" if not found else f"several: {', '.join(found)}"
+            raise ConfigError(f"--dataroot {dataroot}: {what}; name the nuScenes version with --version")
+        version = found[0]
+    elif not (dataroot / version / "sample.json").is_file():
+        raise ConfigError(f"--version {version}: {dataroot / version} holds no sample.json")
+    if drivelm is None:
+        candidates = sorted(p for p in dataroot.glob("*.json") if "drivelm" in p.name.lower())
+        if len(candidates) > 1:
+            names = ", ".join(p.name for p in candidates)
+            raise ConfigError(
+                f"--dataroot {dataroot}: several DriveLM files ({names}); pick one with --drivelm"
+            )
+        drivelm = candidates[0] if candidates else None
+    elif not drivelm.is_file():
+        raise ConfigError(f"--drivelm {drivelm}: no such file")
+    return DatasetPaths(dataroot, version, drivelm)
+
+
+def is_loopback(host: str) -> bool:
+    """True when ``host`` only accepts connections from this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        try:
+            return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+        except (OSError, ValueError):
+            return False

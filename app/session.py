@@ -1,0 +1,771 @@
+"""The viewer's backend API: what the GUI panels call and what the tests drive headless.
+
+:class:`Backend` is one per server: the nuScenes split, the DriveLM QA of each key frame, the two
+models and the :class:`~app.qa.QaService` worker, and a cache of display-sized camera images.
+:class:`Session` is one per browser tab: the selected scene and sample, the model choice, the
+where-it-looked settings and the conversation. Tabs never share a Session, so two people on one
+server never see each other's chat.
+
+Bad input raises :class:`SessionError` with a message meant for the user; :meth:`Session.ask`
+never raises and reports busy / invalid / failed in its :class:`TurnResult` instead. Nothing here
+imports viser.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import logging
+import re
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from app.chat import Conversation, ModelReply, QuestionError, Turn, clean_question
+from app.config import DatasetPaths
+from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, difference_map, shared_scale, symmetric_scale
+from app.models import BASELINE, DISTILLED, ModelSet
+from app.overlays import camera_mosaic, overlay_sample
+from app.qa import Method, Progress, QaAnswer, QaBusy, QaService
+from app.report import ModelAnswer, ReportEntry, build_report
+from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
+from model.data.geometry import BevGrid
+from model.data.nuscenes import NuScenes, SceneInfo
+from model.data.sample import DataError, Sample
+from model.lm.attribution import AttributionMap
+
+log = logging.getLogger(__name__)
+
+DISPLAY_WIDTH = 640  # camera images are shown (and cached) at this width; the mosaic is 3 wide
+MAX_LIVE_TURNS = 8  # turns whose full attention tensors are kept for token / layer / method changes
+ANSWER_TIMEOUT_S = 900.0  # a generous bound: a first SmolLM2 question on a busy CPU takes seconds
+
+
+class SessionError(ValueError):
+    """Bad input from the user (unknown scene, sample out of range, ...); the message says what."""
+
+
+class ModelChoice(enum.Enum):
+    BASELINE = "baseline"
+    DISTILLED = "distilled"
+    BOTH = "both"
+
+    @property
+    def model_names(self) -> tuple[str, ...]:
+        return (BASELINE, DISTILLED) if self is ModelChoice.BOTH else (self.value,)
+
+
+class GroundMap(enum.Enum):
+    """Which map colours the ground and the camera images when both models are shown."""
+
+    BASELINE = "baseline"
+    DISTILLED = "distilled"
+    DIFFERENCE = "difference"
+
+
+class TurnStatus(enum.Enum):
+    OK = "ok"
+    BUSY = "busy"  # the worker's queue (or this tab's previous question) is still full
+    INVALID = "invalid"  # the question or the state was not usable
+    FAILED = "failed"  # the model raised; the message says what
+
+
+@dataclass(frozen=True)
+class DriveLMQuestion:
+    category: str  # perception / prediction / planning / behavior
+    question: str
+    answer: str | None
+
+
+@dataclass(frozen=True, eq=False)
+class SampleView:
+    """What the timeline and camera panels show for the selected sample."""
+
+    scene: SceneInfo
+    index: int
+    count: int
+    sample: Sample
+    images: dict[str, np.ndarray]  # camera -> (h, w, 3) uint8 RGB at display size, no overlays
+
+    @property
+    def token(self) -> str:
+        return self.sample.token
+
+
+@dataclass(frozen=True, eq=False)
+class TurnAnswer:
+    model_name: str
+    qa: QaAnswer
+    correct: bool | None  # None without ground truth or for long free-form answers
+
+    @property
+    def text(self) -> str:
+        return self.qa.answer.text
+
+
+@dataclass(frozen=True, eq=False)
+class TurnResult:
+    status: TurnStatus
+    message: str  # for the user: why it is not OK, or a one-line summary
+    question: str
+    sample_token: str
+    answers: tuple[TurnAnswer, ...] = ()
+    ground_truth: str | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status is TurnStatus.OK
+
+    def answer(self, model_name: str) -> TurnAnswer:
+        for a in self.answers:
+            if a.model_name == model_name:
+                return a
+        raise SessionError(f"this turn has no answer from {model_name}")
+
+
+@dataclass(frozen=True, eq=False)
+class HeatmapView:
+    """One model's where-it-looked map for the latest answer on the shown sample."""
+
+    model_name: str
+    method: Method
+    token: int | None  # None: the whole answer
+    token_text: str | None
+    layers: range  # the layers averaged (mean attention); all layers for rollout / relevancy
+    bev_map: np.ndarray  # (h, w) float32 in [0, 1] on ``grid``
+    grid: BevGrid  # the token grid with the encoder's metric extent
+    faithfulness: float | None
+    bev_share: float  # fraction of the attention/relevance that lands on BEV tokens at all
+
+
+@dataclass(frozen=True, eq=False)
+class CompareView:
+    baseline: HeatmapView
+    distilled: HeatmapView
+    difference: np.ndarray  # (h, w) distilled − baseline
+    scale: ColorScale  # shared by the two maps
+    diff_scale: ColorScale  # symmetric about zero
+
+
+@dataclass(frozen=True, eq=False)
+class DisplayMap:
+    """The map drawn on the ground and projected into the cameras, with its colours."""
+
+    bev_map: np.ndarray  # (h, w)
+    grid: BevGrid
+    scale: ColorScale
+    cmap: Colormap
+    label: str
+
+
+@dataclass(eq=False)
+class _TurnRecord:
+    result: TurnResult
+    scene_name: str
+    whole_maps: dict[str, np.ndarray]  # model -> (h, w) mean attention of the whole answer (report)
+    turn_index: int  # its Turn in the Conversation (updated when a faithfulness score arrives)
+    live: bool = True  # False once older than MAX_LIVE_TURNS: the attention tensors are dropped
+    maps: dict[tuple[str, Method, bool], AttributionMap] = field(default_factory=dict)
+    faith: dict[tuple, float | None] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Answer checking
+
+
+_PUNCT = re.compile(r"[^\w\s.]|(?<!\d)\.|\.(?!\d)")  # punctuation, but keep decimal points
+
+
+def normalize_answer(text: str) -> str:
+    """Lower case, punctuation dropped (decimal points kept), whitespace collapsed."""
+    return " ".join(_PUNCT.sub(" ", text.lower()).split())
+
+
+SHORT_ANSWER_WORDS = 4
+
+
+def judge_answer(prediction: str, truth: str) -> bool | None:
+    """Normalised exact match for yes/no and short answers; None (no verdict) for longer ones.
+
+    A yes/no truth is matched by the prediction's first word, so "Yes, there is one." counts as yes."""
+    t, p = normalize_answer(truth), normalize_answer(prediction)
+    if t in ("yes", "no"):
+        return (p.split() or [""])[0] == t
+    if len(t.split()) <= SHORT_ANSWER_WORDS:
+        return p == t
+    return None
+
+
+def _question_key(text: str) -> str:
+    return " ".join(text.lower().split())
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class Backend:
+    """Shared by every tab of one server."""
+
+    def __init__(
+        self,
+        dataset: NuScenes,
+        drivelm: DriveLMFile | None,
+        models: ModelSet,
+        *,
+        queue_size: int = 4,
+        cache_entries: int = 8,
+        max_new_tokens: int = 32,
+        image_cache_samples: int = 48,
+    ) -> None:
+        self.dataset = dataset
+        self.models = models
+        self.scenes: list[SceneInfo] = dataset.scenes()
+        if not self.scenes:
+            raise DataError(f"{dataset.table_dir}: the split has no scenes")
+        self._scene_by_name = {s.name: s for s in self.scenes}
+        self._samples_by_scene: dict[str, list[str]] = {}
+        self.key_frames: dict[str, KeyFrame] = {}
+        if drivelm is not None:
+            for scene in drivelm.scenes.values():
+                self.key_frames.update(scene.key_frames)
+        self.qa = QaService(
+            models,
+            dataset.sample,
+            queue_size=queue_size,
+            cache_entries=cache_entries,
+            max_new_tokens=max_new_tokens,
+        )
+        self._images: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._image_cache_samples = image_cache_samples
+        self._lock = threading.Lock()
+
+    @classmethod
+    def open(cls, paths: DatasetPaths, models: ModelSet, **kwargs) -> Backend:
+        """Read the split and the QA file (DataError naming the file on bad data)."""
+        dataset = NuScenes(paths.dataroot, paths.version)
+        drivelm = load_drivelm(paths.drivelm) if paths.drivelm is not None else None
+        return cls(dataset, drivelm, models, **kwargs)
+
+    @property
+    def banner(self) -> str | None:
+        return self.models.banner
+
+    @property
+    def num_layers(self) -> int:
+        return next(iter(self.models.models.values())).model.num_layers
+
+    def scene_names(self) -> list[str]:
+        return [s.name for s in self.scenes]
+
+    def scene(self, name: str) -> SceneInfo:
+        try:
+            return self._scene_by_name[name]
+        except KeyError:
+            raise SessionError(
+                f"no scene named {name!r}; the split has {', '.join(self.scene_names())}"
+            ) from None
+
+    def scene_samples(self, scene: SceneInfo) -> list[str]:
+        with self._lock:
+            tokens = self._samples_by_scene.get(scene.token)
+        if tokens is None:
+            tokens = self.dataset.scene_samples(scene.token)
+            with self._lock:
+                self._samples_by_scene[scene.token] = tokens
+        return tokens
+
+    def sample(self, token: str) -> Sample:
+        return self.dataset.sample(token)
+
+    def key_frame(self, sample_token: str) -> KeyFrame | None:
+        return self.key_frames.get(sample_token)
+
+    def display_images(self, sample: Sample) -> dict[str, np.ndarray]:
+        """The six camera images at DISPLAY_WIDTH, cached (treat as read-only)."""
+        with self._lock:
+            hit = self._images.get(sample.token)
+            if hit is not None:
+                self._images.move_to_end(sample.token)
+                return hit
+        images = {}
+        for camera in sample.camera_list():
+            image = camera.load_image()
+            h, w = image.shape[:2]
+            if w > DISPLAY_WIDTH:
+                size = (DISPLAY_WIDTH, max(1, round(h * DISPLAY_WIDTH / w)))
+                image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            images[camera.name] = image
+        with self._lock:
+            self._images[sample.token] = images
+            while len(self._images) > self._image_cache_samples:
+                self._images.popitem(last=False)
+        return images
+
+    def new_session(self) -> Session:
+        return Session(self)
+
+    def close(self) -> None:
+        self.qa.close()
+
+
+class Session:
+    """One browser tab's state and actions."""
+
+    def __init__(self, backend: Backend) -> None:
+        self.backend = backend
+        self.conversation = Conversation()
+        self.choice = ModelChoice.DISTILLED
+        self.ground = GroundMap.DIFFERENCE
+        self.method = Method.MEAN
+        self.layers: tuple[int, int] = (0, backend.num_layers - 1)  # inclusive
+        self.token: int | None = None
+        self._scene: SceneInfo | None = None
+        self._tokens: list[str] = []
+        self._index = 0
+        self._records: list[_TurnRecord] = []
+        self._asking = False
+        self._lock = threading.RLock()
+
+    # -- navigation -----------------------------------------------------------------------------
+
+    @property
+    def scene(self) -> SceneInfo | None:
+        return self._scene
+
+    @property
+    def index(self) -> int:
+        return self._index
+
+    @property
+    def num_samples(self) -> int:
+        return len(self._tokens)
+
+    @property
+    def sample_token(self) -> str | None:
+        return self._tokens[self._index] if self._tokens else None
+
+    def open_scene(self, name: str) -> SampleView:
+        """Select a scene by name and show its first sample."""
+        scene = self.backend.scene(name)
+        tokens = self.backend.scene_samples(scene)
+        if not tokens:
+            raise SessionError(f"scene {name} has no samples")
+        with self._lock:
+            self._scene, self._tokens, self._index = scene, tokens, 0
+            self.token = None
+        return self.view()
+
+    def select_sample(self, index: int) -> SampleView:
+        """Show sample ``index`` (0-based) of the open scene."""
+        with self._lock:
+            if self._scene is None:
+                raise SessionError("open a scene first")
+            if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(self._tokens):
+                raise SessionError(f"sample index {index!r} is outside 0..{len(self._tokens) - 1}")
+            self._index = index
+            self.token = None
+        return self.view()
+
+    def view(self) -> SampleView:
+        with self._lock:
+            if self._scene is None:
+                raise SessionError("open a scene first")
+            scene, index, count, token = (
+                self._scene,
+                self._index,
+                len(self._tokens),
+                self._tokens[self._index],
+            )
+        sample = self.backend.sample(token)
+        return SampleView(scene, index, count, sample, self.backend.display_images(sample))
+
+    def encode_ahead(self) -> None:
+        """Ask the worker to encode this sample and the next one for the chosen models while idle."""
+        with self._lock:
+            tokens = self._tokens[self._index : self._index + 2]
+        if tokens:
+            self.backend.qa.prefetch(self.choice.model_names, tokens)
+
+    # -- settings -------------------------------------------------------------------------------
+
+    def set_model_choice(self, choice: ModelChoice | str) -> None:
+        self.choice = _enum(ModelChoice, choice, "model choice")
+        self.token = None
+
+    def set_ground(self, ground: GroundMap | str) -> None:
+        self.ground = _enum(GroundMap, ground, "ground map")
+
+    def set_method(self, method: Method | str) -> None:
+        self.method = _enum(Method, method, "attribution method")
+
+    def set_layers(self, first: int, last: int) -> None:
+        """Layers first..last (inclusive, 0-based) for mean attention."""
+        n = self.backend.num_layers
+        if not (0 <= first <= last < n):
+            raise SessionError(f"layer range {first}..{last} must lie within 0..{n - 1} with first <= last")
+        self.layers = (int(first), int(last))
+
+    def select_token(self, token: int | None) -> None:
+        """Show one answer token's map (index into the answer), or None for the whole answer."""
+        if token is None:
+            self.token = None
+            return
+        tokens = self.answer_tokens()
+        if not isinstance(token, int) or not 0 <= token < len(tokens):
+            raise SessionError(f"answer token {token!r} is outside 0..{len(tokens) - 1}")
+        self.token = token
+
+    def answer_tokens(self) -> list[str]:
+        """Selectable tokens of the latest answer on this sample (position-wise for both models)."""
+        record = self._current_record()
+        if record is None:
+            return []
+        lists = [a.qa.answer.tokens for a in record.result.answers]
+        n = min(len(t) for t in lists)
+        if len(lists) == 1:
+            return list(lists[0])
+        return [" / ".join(t[i] for t in lists) for i in range(n)]
+
+    # -- DriveLM --------------------------------------------------------------------------------
+
+    def drivelm_questions(self) -> list[DriveLMQuestion]:
+        """This key frame's DriveLM questions in DriveLM's category order (empty without a QA file)."""
+        token = self.sample_token
+        frame = self.backend.key_frame(token) if token is not None else None
+        if frame is None:
+            return []
+        return [
+            DriveLMQuestion(c, item.question, item.answer) for c, item in frame.all_qa() if c in QA_CATEGORIES
+        ]
+
+    def ground_truth(self, question: str) -> DriveLMQuestion | None:
+        key = _question_key(question)
+        for q in self.drivelm_questions():
+            if _question_key(q.question) == key and q.answer is not None:
+                return q
+        return None
+
+    # -- asking ---------------------------------------------------------------------------------
+
+    def ask(
+        self, question: str, progress: Progress | None = None, with_faithfulness: bool = True
+    ) -> TurnResult:
+        """Ask the chosen model(s) about the shown sample; blocks until answered. Never raises."""
+        t0 = time.perf_counter()
+        token = self.sample_token or ""
+        try:
+            text = clean_question(question)
+        except QuestionError as e:
+            return TurnResult(TurnStatus.INVALID, str(e), str(question)[:200], token)
+        if not token:
+            return TurnResult(TurnStatus.INVALID, "open a scene first", text, token)
+        with self._lock:
+            if self._asking:
+                return TurnResult(TurnStatus.BUSY, "still answering your previous question", text, token)
+            self._asking = True
+            names = self.choice.model_names
+            scene_name = self._scene.name if self._scene else ""
+        try:
+            try:
+                futures = self.backend.qa.ask_many(names, token, text, progress, with_faithfulness)
+            except QaBusy as e:
+                return TurnResult(TurnStatus.BUSY, str(e), text, token)
+            try:
+                qas = [f.result(timeout=ANSWER_TIMEOUT_S) for f in futures]
+            except Exception as e:
+                log.exception("question failed")
+                return TurnResult(TurnStatus.FAILED, f"the model failed: {_describe(e)}", text, token)
+        finally:
+            with self._lock:
+                self._asking = False
+        gt = self.ground_truth(text)
+        truth = gt.answer if gt is not None else None
+        answers = tuple(
+            TurnAnswer(qa.model_name, qa, judge_answer(qa.answer.text, truth) if truth is not None else None)
+            for qa in qas
+        )
+        seconds = time.perf_counter() - t0
+        result = TurnResult(
+            TurnStatus.OK, f"answered in {seconds:.1f} s", text, token, answers, truth, seconds
+        )
+        with self._lock:
+            record = _TurnRecord(
+                result=result,
+                scene_name=scene_name,
+                whole_maps={a.model_name: a.qa.attention.whole.numpy().astype(np.float32) for a in answers},
+                turn_index=len(self.conversation.turns),
+            )
+            for a in answers:
+                if a.qa.faithfulness is not None:
+                    record.faith[self._default_faith_key(a.model_name)] = a.qa.faithfulness.score
+            self._records.append(record)
+            for old in self._records[:-MAX_LIVE_TURNS]:
+                old.live, old.maps = False, {}
+            self.token = None
+            self.conversation.add(
+                Turn(
+                    question=text,
+                    sample_token=token,
+                    replies=tuple(
+                        ModelReply(
+                            a.model_name,
+                            a.text or "(no answer)",
+                            a.correct,
+                            a.qa.faithfulness.score if a.qa.faithfulness is not None else None,
+                        )
+                        for a in answers
+                    ),
+                    ground_truth=truth,
+                )
+            )
+        return result
+
+    @property
+    def last_turn(self) -> TurnResult | None:
+        with self._lock:
+            return self._records[-1].result if self._records else None
+
+    def conversation_markdown(self, pending: str | None = None, newest_first: bool = False) -> str:
+        """The chat as markdown; ``newest_first`` puts the latest turn right under the question box."""
+        with self._lock:
+            if not newest_first:
+                return self.conversation.to_markdown(pending)
+            return Conversation(turns=list(reversed(self.conversation.turns))).to_markdown(pending)
+
+    # -- where it looked ------------------------------------------------------------------------
+
+    def _current_record(self) -> _TurnRecord | None:
+        """The latest turn asked about the shown sample (maps of other samples do not apply here)."""
+        token = self.sample_token
+        with self._lock:
+            for record in reversed(self._records):
+                if record.result.sample_token == token:
+                    return record if record.live else None
+        return None
+
+    def has_heatmap(self) -> bool:
+        return self._current_record() is not None
+
+    def heatmap(
+        self,
+        model_name: str | None = None,
+        method: Method | None = None,
+        token: int | None | str = "selected",
+        layers: tuple[int, int] | None = None,
+        with_faithfulness: bool = True,
+    ) -> HeatmapView | None:
+        """Where ``model_name`` (default: the chosen model, distilled for both) looked for the latest
+        answer on this sample, or None when nothing was asked here. Blocks while the worker computes
+        rollout / relevancy / faithfulness the first time; cached per turn after that."""
+        record = self._current_record()
+        if record is None:
+            return None
+        method = self.method if method is None else method
+        token = self.token if token == "selected" else token
+        first, last = self.layers if layers is None else layers
+        names = [a.model_name for a in record.result.answers]
+        name = model_name or (
+            DISTILLED if DISTILLED in names and self.choice is ModelChoice.BOTH else names[0]
+        )
+        turn_answer = record.result.answer(name)
+        qa = turn_answer.qa
+        if token is not None and not 0 <= token < len(qa.answer.tokens):
+            raise SessionError(
+                f"answer token {token} is outside this answer's {len(qa.answer.tokens)} tokens"
+            )
+        n_layers = self.backend.num_layers
+        layer_range = range(first, last + 1) if method is Method.MEAN else range(n_layers)
+        amap = self._attribution(record, qa, method, token is not None, layer_range)
+        if token is None:
+            bev = amap.whole
+            share = float(amap.whole_bev_share)
+        else:
+            if amap.per_token is None or amap.per_token_bev_share is None:
+                raise SessionError(f"{method.value} has no per-token maps")
+            bev = amap.per_token[token]
+            share = float(amap.per_token_bev_share[token])
+        faith = self._faithfulness(record, qa, method, token, layer_range, bev) if with_faithfulness else None
+        vm = self.backend.models.models[name]
+        return HeatmapView(
+            model_name=name,
+            method=method,
+            token=token,
+            token_text=qa.answer.tokens[token] if token is not None else None,
+            layers=layer_range,
+            bev_map=bev.numpy().astype(np.float32),
+            grid=vm.token_grid,
+            faithfulness=faith,
+            bev_share=share,
+        )
+
+    def compare(self, with_faithfulness: bool = True) -> CompareView | None:
+        """Both models' maps for the latest two-model answer on this sample, and their difference."""
+        record = self._current_record()
+        if record is None or len(record.result.answers) < 2:
+            return None
+        base = self.heatmap(BASELINE, with_faithfulness=with_faithfulness)
+        dist = self.heatmap(DISTILLED, with_faithfulness=with_faithfulness)
+        assert base is not None and dist is not None
+        diff = difference_map(dist.bev_map, base.bev_map)
+        return CompareView(base, dist, diff, shared_scale(base.bev_map, dist.bev_map), symmetric_scale(diff))
+
+    def display_map(self) -> DisplayMap | None:
+        """The map for the ground texture and the camera overlays, per the model choice and ground map."""
+        record = self._current_record()
+        if record is None:
+            return None
+        if len(record.result.answers) >= 2:
+            view = self.compare(with_faithfulness=False)
+            assert view is not None
+            if self.ground is GroundMap.DIFFERENCE:
+                return DisplayMap(
+                    view.difference, view.distilled.grid, view.diff_scale, DIVERGING, "distilled − baseline"
+                )
+            chosen = view.baseline if self.ground is GroundMap.BASELINE else view.distilled
+            return DisplayMap(chosen.bev_map, chosen.grid, view.scale, TURBO, chosen.model_name)
+        single = self.heatmap(with_faithfulness=False)
+        assert single is not None
+        return DisplayMap(single.bev_map, single.grid, ColorScale(0.0, 1.0), TURBO, single.model_name)
+
+    def _attribution(
+        self, record: _TurnRecord, qa: QaAnswer, method: Method, per_token: bool, layers: range
+    ) -> AttributionMap:
+        if method is Method.MEAN:
+            if layers == range(self.backend.num_layers):
+                return qa.attention
+            return QaService.mean_map(qa, layers)
+        # Rollout always gives per-token maps; relevancy needs one backward pass per token for them.
+        key = (qa.model_name, method, per_token and method is Method.RELEVANCY)
+        hit = record.maps.get(key)
+        if hit is None:
+            hit = _wait(lambda: self.backend.qa.attribute(qa, method, per_token=key[2]))
+            record.maps[key] = hit
+        return hit
+
+    def _faithfulness(
+        self,
+        record: _TurnRecord,
+        qa: QaAnswer,
+        method: Method,
+        token: int | None,
+        layers: range,
+        bev: torch.Tensor,
+    ) -> float | None:
+        if not qa.answer.token_ids:
+            return None
+        key = (qa.model_name, method, token, layers.start, layers.stop)
+        if key not in record.faith:
+            score = _wait(lambda: self.backend.qa.faithfulness(qa, bev, upto_token=token)).score
+            with self._lock:
+                record.faith[key] = score
+                if key == self._default_faith_key(qa.model_name):  # the chat shows this one
+                    self._set_reply_faithfulness(record, qa.model_name, score)
+        return record.faith[key]
+
+    def _default_faith_key(self, model_name: str) -> tuple:
+        """The key of the whole-answer mean-attention map over all layers: the chat's score."""
+        return (model_name, Method.MEAN, None, 0, self.backend.num_layers)
+
+    def _set_reply_faithfulness(self, record: _TurnRecord, model_name: str, score: float) -> None:
+        turn = self.conversation.turns[record.turn_index]
+        replies = tuple(
+            dataclasses.replace(r, faithfulness=score) if r.model_name == model_name else r
+            for r in turn.replies
+        )
+        self.conversation.turns[record.turn_index] = dataclasses.replace(turn, replies=replies)
+
+    # -- pictures and report --------------------------------------------------------------------
+
+    def camera_images(self, show_boxes: bool = True, show_heatmap: bool = True) -> dict[str, np.ndarray]:
+        """The six display images with the boxes and the display map drawn on."""
+        view = self.view()
+        shown = self.display_map() if show_heatmap else None
+        return overlay_sample(
+            view.sample,
+            view.images,
+            show_boxes=show_boxes,
+            bev_map=None if shown is None else shown.bev_map,
+            grid=None if shown is None else shown.grid,
+            scale=None if shown is None else shown.scale,
+            cmap=TURBO if shown is None else shown.cmap,
+        )
+
+    def camera_mosaic(self, show_boxes: bool = True, show_heatmap: bool = True) -> np.ndarray:
+        """(2h + gap, 3w + 2 gap, 3) mosaic in the nuScenes layout."""
+        return camera_mosaic(self.camera_images(show_boxes, show_heatmap))
+
+    def export_report(self) -> str:
+        """A self-contained HTML report of this tab's questions (images, BEV maps, answers)."""
+        with self._lock:
+            records = list(self._records)
+        entries = []
+        for record in records:
+            result = record.result
+            sample = self.backend.sample(result.sample_token)
+            images = self.backend.display_images(sample)
+            single = len(result.answers) == 1
+            grid = self.backend.models.models[result.answers[0].model_name].token_grid
+            overlays = overlay_sample(
+                sample,
+                images,
+                bev_map=record.whole_maps[result.answers[0].model_name] if single else None,
+                grid=grid,
+                scale=ColorScale(0.0, 1.0),
+            )
+            answers = tuple(
+                ModelAnswer(
+                    model_name=a.model_name,
+                    answer=a.text or "(no answer)",
+                    bev_map=record.whole_maps[a.model_name],
+                    correct=a.correct,
+                    faithfulness=record.faith.get(self._default_faith_key(a.model_name)),
+                )
+                for a in result.answers
+            )
+            entries.append(
+                ReportEntry(
+                    question=result.question,
+                    scene_name=record.scene_name,
+                    sample_token=result.sample_token,
+                    camera_images=overlays,
+                    answers=answers,
+                    ground_truth=result.ground_truth,
+                    bev_extent=grid,
+                )
+            )
+        return build_report(entries)
+
+
+def _enum(kind: type[enum.Enum], value: object, what: str):
+    if isinstance(value, kind):
+        return value
+    try:
+        return kind(value)
+    except ValueError:
+        raise SessionError(f"unknown {what} {value!r}; choose one of {[m.value for m in kind]}") from None
+
+
+def _wait(submit: Callable[[], Future]):
+    """Submit a worker job and wait for it; busy and model failures become SessionErrors."""
+    try:
+        future = submit()
+    except QaBusy as e:
+        raise SessionError(str(e)) from e
+    try:
+        return future.result(timeout=ANSWER_TIMEOUT_S)
+    except Exception as e:
+        log.exception("model job failed")
+        raise SessionError(f"the model failed: {_describe(e)}") from e
+
+
+def _describe(error: BaseException) -> str:
+    text = str(error).strip() or type(error).__name__
+    return text.splitlines()[0][:300]

@@ -1,0 +1,145 @@
+"""The GUI in process: a viser server on port 0 with the tiny backend; widgets are driven by setting
+``handle.value`` (which runs their callbacks at once, NOTES §3) and the effects are awaited."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import viser
+from test_session import YES_NO_Q, make_backend, write_tiny_split
+
+from app.chat import escape_markdown
+from app.panels import WHOLE_ANSWER, TabUi
+from app.session import Backend
+
+
+def wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.02)
+    raise AssertionError("condition not reached in time")
+
+
+@pytest.fixture(scope="module")
+def backend(tmp_path_factory) -> Iterator[Backend]:
+    split = write_tiny_split(tmp_path_factory.mktemp("panels_split"))
+    b = make_backend(split)
+    yield b
+    b.close()
+
+
+@pytest.fixture
+def ui(backend) -> Iterator[TabUi]:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    tab = TabUi(server, backend)
+    yield tab
+    tab.close(wait=True)
+    server.stop()
+
+
+def test_widgets_exist_and_show_the_first_sample(ui, backend):
+    assert ui.question.label == "Question" and ui.ask_button.label == "Ask"
+    assert ui.scene_dropdown.options == tuple(backend.scene_names())
+    assert ui.sample_slider.max == 3 and ui.sample_slider.value == 1  # 1-based for people
+    assert ui.model_dropdown.options == ("distilled", "baseline", "both")
+    assert ui.method_dropdown.options == ("mean", "rollout", "relevancy")
+    assert len(ui.drivelm_dropdown.options) == 4  # placeholder + three questions
+    assert ui.banner.visible and "untrained weights" in ui.banner.content
+    mosaic = ui.mosaic.image
+    assert mosaic.shape == (2 * 90 + 4, 3 * 160 + 8, 3)
+    assert ui.scene_view.boxes.visible and len(ui.scene_view.shown_boxes) == 3
+    assert not ui.scene_view.heatmap.visible  # nothing asked yet
+    ui.show_boxes.value = False  # the toggle hides the boxes in the 3D view and in the cameras
+    wait_for(lambda: not ui.scene_view.boxes.visible and not np.array_equal(mosaic, ui.mosaic.image))
+
+
+def test_ask_puts_the_answer_in_the_chat_and_updates_the_heatmap(ui):
+    ui.drivelm_dropdown.value = ui.drivelm_dropdown.options[1]  # pick the yes/no DriveLM question
+    assert ui.question.value == YES_NO_Q
+    before = ui.mosaic.image.copy()
+    ui.ask_button.value = True  # a click: runs the on_click callback, which starts the ask thread
+    wait_for(lambda: "ground truth" in ui.conversation.content and ui.scene_view.heatmap.visible)
+    content = ui.conversation.content
+    assert "Are there moving cars" in content and "**distilled:**" in content
+    assert ui.question.value == ""  # cleared for the next question
+    heat = ui.scene_view.heatmap
+    assert heat.visible and heat.image.ndim == 3 and heat.image.shape[2] == 4 and heat.image[..., 3].max() > 0
+    assert ui.map_image.visible and "faithfulness" in ui.faithfulness.content
+    assert ui.token_dropdown.options[0] == WHOLE_ANSWER and not ui.token_dropdown.disabled
+    assert not np.array_equal(before, ui.mosaic.image)  # the heatmap is projected into the cameras
+
+    # One token, another method: the maps are recomputed on the tab's refresh thread.
+    ui.token_dropdown.value = ui.token_dropdown.options[1]
+    ui.method_dropdown.value = "rollout"
+    wait_for(lambda: "rollout" in (ui.map_image.label or "") and "computing" not in ui.faithfulness.content)
+    assert "token" in ui.map_image.label
+
+
+def test_both_models_show_side_by_side_maps_and_difference(ui):
+    ui.model_dropdown.value = "both"
+    ui.question.value = "What is behind the ego car?"
+    ui.ask_button.value = True
+    wait_for(lambda: "**baseline:**" in ui.conversation.content and not ui.ask_button.disabled)
+    wait_for(lambda: ui.ground_dropdown.visible)  # the last widget the refresh writes
+    assert ui.map_image.visible and "distilled − baseline" in ui.map_image.label
+    assert ui.map_image.image.shape[1] > 2 * 300  # two 300 px maps (report.BEV_IMAGE_PX) side by side
+    assert ui.faithfulness.content.count("faithfulness") >= 2
+
+
+def test_switching_samples_and_bad_input_never_raise(ui):
+    ui.question.value = "   "
+    ui.ask_button.value = True
+    wait_for(lambda: "type a question" in ui.status.content)
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True
+    wait_for(lambda: "Is the road clear?" in ui.conversation.content and not ui.ask_button.disabled)
+    ui.sample_slider.value = 2
+    assert ui.session.index == 1
+    wait_for(lambda: not ui.scene_view.heatmap.visible)  # the answer was about sample 0
+    ui.sample_slider.value = 1
+    wait_for(lambda: ui.scene_view.heatmap.visible)
+    ui.scene_dropdown.value = ui.scene_dropdown.options[1]
+    assert ui.session.scene.name == ui.scene_dropdown.options[1] and ui.sample_slider.value == 1
+    wait_for(lambda: escape_markdown(ui.session.scene.name) in ui.sample_info.content)
+
+
+def test_dragging_the_slider_coalesces_redraws(ui):
+    drawn: list[str] = []
+    show = ui._show
+
+    def counting_show() -> None:
+        drawn.append(ui.session.sample_token)
+        show()
+
+    ui._show = counting_show
+    for value in (2, 3, 2, 3, 1, 2, 3):
+        ui.sample_slider.value = value
+    last = ui.session.sample_token
+    wait_for(lambda: bool(drawn) and drawn[-1] == last and "key frame 3 of 3" in ui.sample_info.content)
+    assert len(drawn) < 7  # not one full redraw per slider step
+
+
+def test_box_click_shows_its_details(ui):
+    box = ui.scene_view.shown_boxes[0]
+    ui.show_box_details(box)  # what the batched mesh's click callback calls
+    assert "**car**" in ui.box_details.content and f"{box.distance:.1f} m" in ui.box_details.content
+
+
+def test_export_sends_a_report(ui):
+    ui.question.value = "Anything to report?"
+    ui.ask_button.value = True
+    wait_for(lambda: "Anything to report?" in ui.conversation.content and not ui.ask_button.disabled)
+    ui.export_button.value = True
+    assert ui.last_export.startswith("<!DOCTYPE html>") and "Anything to report?" in ui.last_export
+
+
+def test_play_advances_samples(ui):
+    ui.play_button.value = True
+    wait_for(lambda: ui.session.index == 2, timeout=20)
+    wait_for(lambda: ui.play_button.label == "Play", timeout=20)  # stops at the end of the scene
+    assert ui.sample_slider.value == 3

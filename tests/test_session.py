@@ -1,0 +1,473 @@
+"""The viewer's backend API, headless, on a tiny split with the tiny LLM: open, switch, ask, maps,
+compare, export, per-tab isolation, the busy queue, and the model loading fallbacks."""
+
+from __future__ import annotations
+
+import html.parser
+import json
+import math
+import re
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from app.config import DatasetPaths, resolve_dataset
+from app.models import (
+    BASELINE,
+    DISTILLED,
+    UNTRAINED_BANNER,
+    ModelLoadError,
+    build_bevlm,
+    load_models,
+    tiny_model_config,
+)
+from app.qa import Method, QaBusy
+from app.session import (
+    Backend,
+    GroundMap,
+    ModelChoice,
+    SessionError,
+    TurnStatus,
+    judge_answer,
+    normalize_answer,
+)
+from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, save_drivelm
+from model.data.geometry import make_transform, rot_z, transform_points
+from model.data.nuscenes import NuScenesBuilder
+from model.data.rig import make_rig
+from model.lm.checkpoint import save_checkpoint
+from model.lm.llm import TinySpec, load_llm
+
+VERSION = "v1.0-viewertest"
+SCALE = 0.1  # 160 x 90 images
+YES_NO_Q = "Are there moving cars to the front of the ego car?"
+SHORT_Q = "How many cars are there?"
+LONG_Q = "Predict the behavior of the ego vehicle."
+
+
+@dataclass(frozen=True)
+class TinySplit:
+    paths: DatasetPaths
+    scene_names: list[str]
+    samples: list[list[str]]  # per scene, in time order
+
+
+def write_tiny_split(root: Path, scenes: int = 2, samples_per_scene: int = 3) -> TinySplit:
+    """A nuScenes-format split with textured 160x90 images, a few boxes per sample and a DriveLM file
+    with a yes/no, a short and a long question per key frame."""
+    rig = make_rig(SCALE)
+    builder = NuScenesBuilder(VERSION, "viewer-test")
+    log = builder.add_log("singapore-onenorth")
+    builder.add_map([log], filename="maps/none.png")
+    calib = {name: builder.add_calibration(name, cam.T_ego_from_cam, cam.K) for name, cam in rig.items()}
+    rng = np.random.default_rng(0)
+    names, tokens = [], []
+    for s in range(scenes):
+        name = f"scene-{s + 1:04d}"
+        scene = builder.add_scene(name, f"test scene {s}", log)
+        names.append(name)
+        scene_tokens = []
+        for k in range(samples_per_scene):
+            files = {}
+            for cam_name, cam in rig.items():
+                rel = f"samples/{cam_name}/s{s}_{k}.jpg"
+                (root / rel).parent.mkdir(parents=True, exist_ok=True)
+                image = rng.integers(0, 255, (cam.height, cam.width, 3), dtype=np.uint8)
+                cv2.imwrite(str(root / rel), image)
+                files[cam_name] = (rel, calib[cam_name], cam.width, cam.height)
+            T = make_transform(rot_z(0.1 * k), (10.0 * s + 2.0 * k, 0.0, 0.0))
+            token = builder.add_sample(scene, 1_000_000 * (s + 1) * 10 + 500_000 * k, T, files)
+            scene_tokens.append(token)
+            for j, (x, y) in enumerate([(12.0, -3.0), (-8.0, 5.0), (20.0, 10.0)]):
+                center = transform_points(T, np.array([[x, y, 0.8]]))[0]
+                builder.add_annotation(
+                    token, f"car{j}", "vehicle.car", center, (4.5, 1.9, 1.6), 0.1 * k + 0.3 * j,
+                    ("vehicle.moving",), 4, 50,
+                )  # fmt: skip
+        tokens.append(scene_tokens)
+    builder.write(root)
+    scene_tokens_by_name = {}
+    for row in json.loads((root / VERSION / "scene.json").read_text()):
+        scene_tokens_by_name[row["name"]] = row["token"]
+    qa_scenes = {}
+    for name, scene_samples in zip(names, tokens, strict=True):
+        frames = {
+            t: KeyFrame(
+                key_object_infos={},
+                qa={
+                    "perception": (QAItem(YES_NO_Q, "Yes."), QAItem(SHORT_Q, "Three.")),
+                    "prediction": (),
+                    "planning": (),
+                    "behavior": (
+                        QAItem(
+                            LONG_Q, "The ego vehicle is going straight. The ego vehicle is driving slowly."
+                        ),
+                    ),
+                },
+                image_paths={},
+            )
+            for t in scene_samples
+        }
+        qa_scenes[scene_tokens_by_name[name]] = SceneQA(scene_description=f"{name}", key_frames=frames)
+    save_drivelm(DriveLMFile(scenes=qa_scenes), root / "drivelm_viewertest.json")
+    return TinySplit(resolve_dataset(root, None, None), names, tokens)
+
+
+def make_backend(split: TinySplit, llm=None, queue_size: int = 4, checkpoints: dict | None = None) -> Backend:
+    llm = llm if llm is not None else load_llm(TinySpec())
+    root = split.paths.dataroot
+    dirs = checkpoints or {BASELINE: root / "no-baseline", DISTILLED: root / "no-distilled"}
+    models = load_models(llm, dirs, tiny_model_config())
+    return Backend.open(split.paths, models, queue_size=queue_size, max_new_tokens=6)
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory) -> TinySplit:
+    return write_tiny_split(tmp_path_factory.mktemp("viewer_split"))
+
+
+@pytest.fixture(scope="module")
+def llm():
+    return load_llm(TinySpec())
+
+
+@pytest.fixture(scope="module")
+def backend(split, llm) -> Iterator[Backend]:
+    b = make_backend(split, llm)
+    yield b
+    b.close()
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_dataset_is_found_and_bad_paths_are_named(split, tmp_path):
+    assert split.paths.version == VERSION
+    assert split.paths.drivelm is not None and split.paths.drivelm.name == "drivelm_viewertest.json"
+    from app.config import ConfigError
+
+    with pytest.raises(ConfigError, match="--dataroot"):
+        resolve_dataset(tmp_path / "nope", None, None)
+    with pytest.raises(ConfigError, match="--version v9"):
+        resolve_dataset(split.paths.dataroot, "v9", None)
+    with pytest.raises(ConfigError, match="--drivelm"):
+        resolve_dataset(split.paths.dataroot, None, tmp_path / "missing.json")
+
+
+def test_untrained_models_share_one_llm_and_say_so(backend):
+    models = backend.models.models
+    assert list(models) == [BASELINE, DISTILLED]
+    assert models[BASELINE].model.llm is models[DISTILLED].model.llm  # one frozen LLM in memory
+    assert not models[BASELINE].trained and not models[DISTILLED].trained
+    assert UNTRAINED_BANNER in (backend.banner or "")
+    assert len(backend.models.warnings) == 2 and all("does not exist" in w for w in backend.models.warnings)
+    # Seeded: the two fallbacks differ from each other (else the compare view would be all zeros).
+    p_base = models[BASELINE].model.projector.fc1.weight
+    p_dist = models[DISTILLED].model.projector.fc1.weight
+    assert not torch.equal(p_base, p_dist)
+
+
+def test_checkpoints_load_and_bad_ones_are_refused(split, llm, tmp_path):
+    config = tiny_model_config()
+    torch.manual_seed(5)
+    trained = build_bevlm(config, llm)
+    save_checkpoint(tmp_path / "ckpt", trained.trainable_modules(), config={"model": config}, llm=llm)
+    models = load_models(llm, {BASELINE: tmp_path / "ckpt", DISTILLED: tmp_path / "none"}, config)
+    assert models.models[BASELINE].trained and not models.models[DISTILLED].trained
+    assert torch.equal(models.models[BASELINE].model.projector.fc1.weight, trained.projector.fc1.weight)
+    assert models.banner is not None and models.banner.startswith(DISTILLED)
+    with pytest.raises(ModelLoadError, match="--distilled .*no such checkpoint"):
+        load_models(llm, {DISTILLED: tmp_path / "typo"}, config, required=frozenset({DISTILLED}))
+    other = load_llm(TinySpec(seed=1))
+    with pytest.raises(ModelLoadError, match="--baseline .*trained with LLM"):
+        load_models(other, {BASELINE: tmp_path / "ckpt"}, config)
+
+
+def test_open_scene_and_switch_samples(backend, split):
+    session = backend.new_session()
+    with pytest.raises(SessionError, match="open a scene first"):
+        session.select_sample(0)
+    view = session.open_scene(split.scene_names[1])
+    assert view.index == 0 and view.count == 3 and view.token == split.samples[1][0]
+    assert set(view.images) == set(view.sample.cameras) and len(view.images) == 6
+    assert view.images["CAM_FRONT"].shape == (90, 160, 3)
+    view = session.select_sample(2)
+    assert view.token == split.samples[1][2]
+    with pytest.raises(SessionError, match="outside 0..2"):
+        session.select_sample(3)
+    with pytest.raises(SessionError, match="no scene named"):
+        session.open_scene("scene-9999")
+    assert [q.question for q in session.drivelm_questions()] == [YES_NO_Q, SHORT_Q, LONG_Q]
+    mosaic = session.camera_mosaic()
+    assert mosaic.shape == (2 * 90 + 4, 3 * 160 + 8, 3)
+
+
+def test_ask_gives_answer_heatmap_and_ground_truth(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    session.set_model_choice(ModelChoice.DISTILLED)
+    stages: list[str] = []
+    result = session.ask("  " + YES_NO_Q.upper() + " ", progress=stages.append)
+    assert result.ok, result.message
+    assert result.ground_truth == "Yes." and len(result.answers) == 1
+    answer = result.answers[0]
+    assert answer.model_name == DISTILLED
+    assert answer.correct == judge_answer(answer.text, "Yes.")
+    att = answer.qa.answer.attention
+    assert att is not None and att.shape[0] == len(answer.qa.answer.token_ids)
+    assert tuple(att.shape[1:]) == (backend.num_layers, 4, 4, 4)  # tiny LLM: 2 layers, 4 heads; 4x4 tokens
+    assert any("encoding" in s for s in stages) and any("answering" in s for s in stages)
+
+    heat = session.heatmap()
+    assert heat is not None and heat.bev_map.shape == (4, 4)
+    assert heat.grid.rows == 4 and heat.grid.x_range == backend.models.models[DISTILLED].bev_grid.x_range
+    assert np.isfinite(heat.bev_map).all() and heat.bev_map.min() >= 0.0 and heat.bev_map.max() <= 1.0
+    assert heat.faithfulness is not None and math.isfinite(heat.faithfulness)
+    # Follow-up on the same sample reuses the cached prefix: no encoding stage this time.
+    stages.clear()
+    follow = session.ask("Is there a pedestrian?", progress=stages.append)
+    assert follow.ok and follow.ground_truth is None and follow.answers[0].correct is None
+    assert not any("encoding" in s for s in stages) and follow.answers[0].qa.encode_s == 0.0
+    md = session.conversation_markdown()
+    assert "Is there a pedestrian?" in md and "ground truth" in md
+
+
+def test_faithfulness_can_follow_the_answer(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    result = session.ask("Where is the truck?", with_faithfulness=False)
+    assert result.ok and result.answers[0].qa.faithfulness is None
+    assert "faithfulness" not in session.conversation_markdown()
+    assert session.heatmap(with_faithfulness=False).faithfulness is None
+    score = session.heatmap().faithfulness  # computed in the worker now, then cached
+    assert score is not None and f"faithfulness {score:+.2f}" in session.conversation_markdown()
+
+
+def test_token_layer_and_method_maps(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    assert session.heatmap() is None  # nothing asked on this sample yet in this tab
+    result = session.ask("What is in front of the ego car?")
+    assert result.ok
+    n_tokens = len(result.answers[0].qa.answer.tokens)
+    assert n_tokens >= 1
+    session.select_token(0)
+    token_map = session.heatmap()
+    assert token_map.token == 0 and token_map.token_text == result.answers[0].qa.answer.tokens[0]
+    with pytest.raises(SessionError, match="answer token"):
+        session.select_token(n_tokens)
+    session.select_token(None)
+    session.set_layers(1, 1)
+    top = session.heatmap()
+    session.set_layers(0, 1)
+    both = session.heatmap()
+    assert top.layers == range(1, 2) and both.layers == range(0, 2)
+    with pytest.raises(SessionError, match="layer range"):
+        session.set_layers(1, 0)
+    for method in (Method.ROLLOUT, Method.RELEVANCY):
+        session.set_method(method)
+        view = session.heatmap()
+        assert view.method is method and view.bev_map.shape == (4, 4) and view.faithfulness is not None
+    session.select_token(0)
+    assert session.heatmap().token == 0  # relevancy per token (one backward pass per token)
+    with pytest.raises(SessionError, match="attribution method"):
+        session.set_method("saliency")
+    # Switching samples hides the map: it belongs to the sample it was asked about.
+    session.select_sample(1)
+    assert session.heatmap() is None and session.display_map() is None
+
+
+def test_compare_both_and_difference_map(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    session.set_model_choice("both")
+    result = session.ask(SHORT_Q)
+    assert result.ok and [a.model_name for a in result.answers] == [BASELINE, DISTILLED]
+    assert result.ground_truth == "Three."
+    view = session.compare()
+    assert view is not None
+    np.testing.assert_allclose(view.difference, view.distilled.bev_map - view.baseline.bev_map, atol=1e-6)
+    assert view.diff_scale.vmin == -view.diff_scale.vmax
+    assert view.scale.vmin <= min(view.baseline.bev_map.min(), view.distilled.bev_map.min())
+    assert view.scale.vmax >= max(view.baseline.bev_map.max(), view.distilled.bev_map.max())
+    session.set_ground(GroundMap.DIFFERENCE)
+    shown = session.display_map()
+    assert shown is not None and shown.cmap.diverging and shown.bev_map.shape == (4, 4)
+    session.set_ground("baseline")
+    assert not session.display_map().cmap.diverging
+    # Position-wise token selection across the two answers.
+    tokens = session.answer_tokens()
+    assert len(tokens) == min(len(a.qa.answer.tokens) for a in result.answers)
+
+
+def test_export_report_parses_and_embeds_images(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    session.set_model_choice("both")
+    assert session.ask(YES_NO_Q).ok
+    session.set_model_choice("baseline")
+    assert session.ask("<b>bold</b> & what?").ok
+    text = session.export_report()
+
+    class Collect(html.parser.HTMLParser):
+        def __init__(self):
+            super().__init__()
+            self.images: list[str] = []
+            self.scripts = 0
+
+        def handle_starttag(self, tag, attrs):
+            if tag == "img":
+                self.images.append(dict(attrs)["src"])
+            self.scripts += tag == "script"
+
+    parser = Collect()
+    parser.feed(text)
+    parser.close()
+    # Turn 1: mosaic + two maps + difference; turn 2: mosaic + one map.
+    assert len(parser.images) == 6 and all(src.startswith("data:image/") for src in parser.images)
+    assert parser.scripts == 0
+    assert "&lt;b&gt;bold&lt;/b&gt; &amp; what?" in text and "<b>bold</b>" not in text
+    assert YES_NO_Q in text and "Ground truth" in text
+
+
+def test_two_sessions_do_not_share_conversations(backend, split):
+    a, b = backend.new_session(), backend.new_session()
+    a.open_scene(split.scene_names[0])
+    b.open_scene(split.scene_names[1])
+    assert a.ask("Question for tab A?").ok
+    assert "Question for tab A?" in a.conversation_markdown()
+    assert "Question for tab A?" not in b.conversation_markdown()
+    assert b.last_turn is None and b.heatmap() is None
+    assert a.sample_token != b.sample_token
+
+
+def test_bad_questions_get_messages_not_exceptions(backend, split):
+    session = backend.new_session()
+    assert session.ask("anything?").status is TurnStatus.INVALID  # no scene open
+    session.open_scene(split.scene_names[0])
+    empty = session.ask("   \x00  ")
+    assert empty.status is TurnStatus.INVALID and "type a question" in empty.message
+    huge = session.ask("x" * 5000)
+    assert huge.status is TurnStatus.INVALID and "limit" in huge.message
+    assert session.conversation_markdown().startswith("_Ask")  # nothing was added
+
+
+def test_busy_queue_answers_busy_instead_of_piling_up(split, llm):
+    backend = make_backend(split, llm, queue_size=1)
+    try:
+        gate = threading.Event()
+        started = threading.Event()
+        session = backend.new_session()
+        session.open_scene(split.scene_names[0])
+        token = session.sample_token
+
+        def hold(_text: str) -> None:  # the first job's progress callback blocks the worker
+            started.set()
+            gate.wait(timeout=30)
+
+        first = backend.qa.ask(BASELINE, token, "first?", progress=hold)
+        assert started.wait(timeout=30)
+        second = backend.qa.ask(BASELINE, token, "second?")  # waits in the single slot
+        with pytest.raises(QaBusy, match="busy"):
+            backend.qa.ask(BASELINE, token, "third?")
+        turn = session.ask("fourth?")
+        assert turn.status is TurnStatus.BUSY and "busy" in turn.message
+        gate.set()
+        assert first.result(timeout=60).answer is not None and second.result(timeout=60).answer is not None
+        assert session.ask("fifth?").ok  # free again
+    finally:
+        gate.set()
+        backend.close()
+
+
+def test_encode_ahead_fills_the_cache(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[1])
+    session.select_sample(1)
+    session.set_model_choice("baseline")
+    session.encode_ahead()
+    nxt = split.samples[1][2]
+    for _ in range(600):
+        if backend.qa.is_cached(BASELINE, nxt):
+            break
+        threading.Event().wait(0.05)
+    assert backend.qa.is_cached(BASELINE, nxt)
+
+
+@pytest.mark.parametrize(
+    ("prediction", "truth", "verdict"),
+    [
+        ("Yes, there is.", "Yes.", True),
+        ("no", "Yes.", False),
+        ("Three.", "three", True),
+        ("3.5 meters", "3.5 meters.", True),
+        ("Two.", "Three.", False),
+        ("The ego vehicle is going straight.", LONG_Q + " and more words here", None),
+    ],
+)
+def test_judge_answer(prediction, truth, verdict):
+    assert judge_answer(prediction, truth) is verdict
+
+
+def test_normalize_answer_keeps_decimals():
+    assert normalize_answer("  It is 3.5 m, to the LEFT. ") == "it is 3.5 m to the left"
+    assert re.fullmatch(r"[a-z0-9. ]*", normalize_answer("Yes!? (maybe)"))
+
+
+@pytest.mark.slow
+def test_default_path_smollm2_and_shipped_checkpoints(split):
+    """The real default: SmolLM2 and checkpoints/{baseline,distilled} (random weights with a banner
+    while training has not produced them), one question to both models, once."""
+    from app.config import DEFAULT_BASELINE, DEFAULT_DISTILLED
+    from model.lm.llm import SmolLM2Spec
+    from model.train.config import ModelConfig
+
+    llm = load_llm(SmolLM2Spec())
+    dirs = {BASELINE: DEFAULT_BASELINE, DISTILLED: DEFAULT_DISTILLED}
+    models = load_models(llm, dirs, ModelConfig())
+    for name, directory in dirs.items():
+        assert models.models[name].trained == directory.exists()
+    backend = Backend.open(split.paths, models, max_new_tokens=8)
+    try:
+        session = backend.new_session()
+        session.open_scene(split.scene_names[0])
+        session.set_model_choice("both")
+        result = session.ask(YES_NO_Q, with_faithfulness=False)
+        assert result.ok, result.message
+        assert result.ground_truth == "Yes." and all(a.text for a in result.answers)
+        rows, cols = models.models[DISTILLED].model.token_grid
+        view = session.compare(with_faithfulness=False)
+        assert view is not None and view.difference.shape == (rows, cols)
+    finally:
+        backend.close()
+
+
+def test_serve_says_what_to_fix_and_exits_2(split, tmp_path, capsys):
+    import serve
+
+    root = str(split.paths.dataroot)
+    cases = [
+        (["--dataroot", str(tmp_path / "nope")], "--dataroot"),
+        (["--dataroot", root, "--version", "v0-none"], "--version v0-none"),
+        (["--dataroot", root, "--drivelm", str(tmp_path / "qa.json")], "--drivelm"),
+        (["--dataroot", root, "--port", "70000"], "--port 70000"),
+        (["--dataroot", root, "--llm", str(tmp_path)], "--llm"),
+        (["--dataroot", root, "--llm", "tiny", "--baseline", str(tmp_path / "ckpt")], "--baseline"),
+    ]
+    for argv, what in cases:
+        assert serve.main(argv) == 2, argv
+        err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+        assert len(err) == 1 and what in err[0], (argv, err)
+
+
+def test_loopback_detection():
+    from app.config import is_loopback
+
+    assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
