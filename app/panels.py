@@ -64,7 +64,10 @@ class TabUi:
         self.target = target
         self.backend = backend
         self.session: Session = backend.new_session()
-        self._quiet = 0  # > 0 while widgets are written by code: their callbacks must not react
+        # Per thread: viser runs the callbacks of a value written by code synchronously on the writing
+        # thread, so only that thread's callbacks must not react. A tab-wide flag would also drop what
+        # the user does on another thread while the refresh thread rewrites the DriveLM dropdown.
+        self._local = threading.local()
         self._playing = threading.Event()
         self._closed = threading.Event()
         # One thread per tab for view refreshes (ordered, never concurrent with each other); questions
@@ -195,25 +198,35 @@ class TabUi:
 
     # -- helpers --------------------------------------------------------------------------------
 
+    @property
+    def _quiet(self) -> bool:
+        """True inside ``_quietly`` on the calling thread: the callback is our own write's echo."""
+        return getattr(self._local, "quiet_depth", 0) > 0
+
     @contextlib.contextmanager
     def _quietly(self) -> Iterator[None]:
-        self._quiet += 1
+        self._local.quiet_depth = getattr(self._local, "quiet_depth", 0) + 1
         try:
             yield
         finally:
-            self._quiet -= 1
+            self._local.quiet_depth -= 1
 
-    def _guard(self, fn: Callable) -> Callable:
-        """Callbacks never raise into viser: user errors and bugs both end up in the status line."""
+    def _guard(self, fn: Callable, background: bool = False) -> Callable:
+        """Callbacks never raise into viser: user errors and bugs both end up in the status line.
+
+        ``background`` jobs also log user and data errors: the next redraw clears the status line,
+        so without the log a failed refresh would leave no trace."""
 
         @functools.wraps(fn)
         def wrapped(*args, **kwargs):
             try:
                 return fn(*args, **kwargs)
             except (SessionError, DataError) as e:  # bad input or bad data: say what, no traceback
+                if background:
+                    log.warning("background refresh %s: %s", getattr(fn, "__qualname__", fn), e)
                 self._say(str(e))
             except Exception as e:
-                log.exception("viewer callback failed")
+                log.exception("viewer %s failed", "background refresh" if background else "callback")
                 self._say(f"internal error: {type(e).__name__}: {e}")
             return None
 
@@ -225,7 +238,7 @@ class TabUi:
     def _in_background(self, fn: Callable[[], None]) -> None:
         """Run a (possibly slow) view refresh on this tab's refresh thread."""
         if not self._closed.is_set():
-            self._refresher.submit(self._guard(fn))
+            self._refresher.submit(self._guard(fn, background=True))
 
     # -- timeline -------------------------------------------------------------------------------
 

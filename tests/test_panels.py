@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -122,6 +123,37 @@ def test_dragging_the_slider_coalesces_redraws(ui):
     last = ui.session.sample_token
     wait_for(lambda: bool(drawn) and drawn[-1] == last and "key frame 3 of 3" in ui.sample_info.content)
     assert len(drawn) < 7  # not one full redraw per slider step
+
+
+def test_user_input_is_not_dropped_while_the_refresh_thread_writes_widgets(ui):
+    """The refresh thread silences the callbacks of its own widget writes, never the user's: a slider
+    step taken while a redraw rewrites the DriveLM dropdown must still select the sample."""
+    inside, release = threading.Event(), threading.Event()
+
+    def redraw_writing_widgets() -> None:
+        with ui._quietly():  # as _show while it rewrites the DriveLM dropdown
+            inside.set()
+            release.wait(timeout=30)
+
+    ui._in_background(redraw_writing_widgets)
+    assert inside.wait(timeout=30)
+    try:
+        ui.sample_slider.value = 3
+        assert ui.session.index == 2
+    finally:
+        release.set()
+    wait_for(lambda: "key frame 3 of 3" in ui.sample_info.content)
+
+
+def test_a_failing_background_refresh_is_logged_and_shown(ui, caplog):
+    def broken_refresh() -> None:
+        raise RuntimeError("mosaic exploded")
+
+    with caplog.at_level("WARNING", logger="app.panels"):
+        ui._in_background(broken_refresh)
+        wait_for(lambda: "mosaic exploded" in ui.status.content)  # logged before it is shown
+    record = next(r for r in caplog.records if "background refresh" in r.getMessage())
+    assert record.exc_info is not None and "mosaic exploded" in str(record.exc_info[1])
 
 
 def test_box_click_shows_its_details(ui):
