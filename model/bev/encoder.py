@@ -198,6 +198,16 @@ def _init_sampling_offsets(linear: nn.Linear, heads: int, repeats: int, points: 
         linear.bias.copy_(bias.expand(heads, repeats, points, 2).reshape(-1))
 
 
+def _init_deformable_projections(module: nn.Module) -> None:
+    """BEVFormer's init for a deformable-attention block: zero attention weights (uniform over the
+    sampling points at first), Xavier value/output projections."""
+    nn.init.zeros_(module.attention_weights.weight)
+    nn.init.zeros_(module.attention_weights.bias)
+    for linear in (module.value_proj, module.output_proj):
+        nn.init.xavier_uniform_(linear.weight)
+        nn.init.zeros_(linear.bias)
+
+
 class SpatialCrossAttention(nn.Module):
     """BEV queries read the camera features around their projected pillar points.
 
@@ -220,11 +230,7 @@ class SpatialCrossAttention(nn.Module):
         self.output_proj = nn.Linear(embed_dim, embed_dim)
         self.dropout = nn.Dropout(dropout)
         _init_sampling_offsets(self.sampling_offsets, num_heads, num_levels * num_anchors, points_per_anchor)
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        for linear in (self.value_proj, self.output_proj):
-            nn.init.xavier_uniform_(linear.weight)
-            nn.init.zeros_(linear.bias)
+        _init_deformable_projections(self)
 
     def forward(
         self, query: Tensor, query_pos: Tensor, features: list[Tensor], ref_cam: Tensor, visible: Tensor
@@ -291,11 +297,7 @@ class TemporalSelfAttention(nn.Module):
         self.output_proj = nn.Linear(embed_dim, embed_dim)
         self.dropout = nn.Dropout(dropout)
         _init_sampling_offsets(self.sampling_offsets, num_heads, self.FRAMES, num_points)
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        for linear in (self.value_proj, self.output_proj):
-            nn.init.xavier_uniform_(linear.weight)
-            nn.init.zeros_(linear.bias)
+        _init_deformable_projections(self)
 
     def forward(
         self, query: Tensor, query_pos: Tensor, prev_bev: Tensor | None, ref_2d: Tensor, grid: BevGrid
