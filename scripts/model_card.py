@@ -1,0 +1,114 @@
+"""Write ``MODEL_CARD.md`` for a checkpoint directory from the provenance its training run recorded.
+
+    .venv/bin/python scripts/model_card.py checkpoints/baseline checkpoints/distilled
+
+Everything in the card comes from ``config.json`` (commands, data, steps, wall time, machine,
+validation figures of every stage in the chain), so the card cannot drift from the weights.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _stage_rows(chain: list[dict]) -> list[str]:
+    rows = ["| stage | items | steps × batch | samples/s | wall | machine |", "|" + " --- |" * 6]
+    for s in chain:
+        rows.append(
+            f"| {s['stage']} | {s['items']} | {s['steps']} × {s['global_batch']} | {s['samples_per_s']:.2f} "
+            f"| {s['wall_s'] / 60:.1f} min | {s['machine']} |"
+        )
+    return rows
+
+
+def _val_rows(chain: list[dict]) -> list[str]:
+    keys = sorted({k for s in chain for k in (s.get("val") or {})})
+    rows = ["| stage | " + " | ".join(keys) + " |", "| --- |" + " --- |" * len(keys)]
+    for s in chain:
+        val = s.get("val") or {}
+        cells = [f"{val[k]:.4g}" if isinstance(val.get(k), float) else str(val.get(k, "")) for k in keys]
+        rows.append(f"| {s['stage']} | " + " | ".join(cells) + " |")
+    return rows
+
+
+def _distillation_delta(chain: list[dict]) -> list[str]:
+    """What distillation changed, from the align (before) and distill (after) validation."""
+    by_stage = {s["stage"]: s.get("val") or {} for s in chain}
+    if "align" not in by_stage or "distill" not in by_stage:
+        return []
+    before, after = by_stage["align"], by_stage["distill"]
+    det_before = next((s.get("val") or {} for s in chain if s["stage"] == "detect"), {})
+    rows = ["## What distillation changed (val split, align -> distill)", ""]
+    for key in ("qa_ce", "yes_no_accuracy"):
+        if key in before and key in after:
+            rows.append(f"- {key}: {before[key]:.4f} -> {after[key]:.4f} ({after[key] - before[key]:+.4f})")
+    if "det_loss" in det_before and "det_loss" in after:
+        d0, d1 = det_before["det_loss"], after["det_loss"]
+        rows.append(f"- det_loss (detect -> distill): {d0:.4f} -> {d1:.4f} ({d1 - d0:+.4f})")
+    return [*rows, ""]
+
+
+def _budget(config: dict) -> str:
+    stages = ("detect", "align", "distill", "plan")
+    return ", ".join(f"{s} {config[s]['loop']['epochs']:g} epoch(s)" for s in stages if s in config)
+
+
+def model_card(directory: Path) -> str:
+    config = json.loads((directory / "config.json").read_text(encoding="utf-8"))
+    prov = config["config"]["provenance"]
+    chain = [*prov.get("chain", []), {k: v for k, v in prov.items() if k != "chain"}]
+    total_min = sum(s["wall_s"] for s in chain) / 60
+    llm = config["llm"]
+    lines = [
+        f"# {directory.name}",
+        "",
+        f"BEVLM checkpoint trained by this project's commands; frozen LLM `{llm['name']}` "
+        f"(sha256 `{llm['content_hash'][:16]}…`, referenced, not stored). Modules: "
+        + ", ".join(f"`{m}`" for m in config["modules"])
+        + ".",
+        "",
+        "## Commands (in order)",
+        "",
+        "```bash",
+        *(s["command"] for s in chain),
+        "```",
+        "",
+        "`bash scripts/train_shipped.sh` runs the whole chain, including the data generation "
+        "(`python -m model.data.world --out data/train --split train --scenes 3`, "
+        "`--out data/val --split val --scenes 1`).",
+        "",
+        f"## Data and time (total wall {total_min:.0f} min)",
+        "",
+        f"Train: `{prov['data']}` ({prov['version']}, QA `{prov['drivelm']}`); "
+        f"validation: `{prov.get('val_data')}`.",
+        "",
+        *_stage_rows(chain),
+        "",
+        f"Budget: {_budget(config['config'])}; encoder {config['config']['model']['encoder']['embed_dim']} "
+        f"channels on a {config['config']['model']['encoder']['grid']['rows']}x"
+        f"{config['config']['model']['encoder']['grid']['cols']} BEV grid.",
+        "",
+        *_distillation_delta(chain),
+        "## Validation figures (each stage's own validation, on the val split)",
+        "",
+        *_val_rows(chain),
+        "",
+        "qa_ce: mean answer cross-entropy per category; yes_no_accuracy: greedy answers to the existence "
+        "questions; det_*: CenterPoint losses; plan rows: planner L2 / collision figures.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    for arg in argv:
+        directory = Path(arg)
+        (directory / "MODEL_CARD.md").write_text(model_card(directory), encoding="utf-8")
+        print(f"wrote {directory / 'MODEL_CARD.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
