@@ -66,7 +66,8 @@ class Conversation:
         for turn in self.turns:
             parts.append(f"**Q:** {escape_markdown(turn.question)}")
             for reply in turn.replies:
-                verdict = "" if reply.correct is None else (" ✅" if reply.correct else " ❌")
+                # Words, not emoji: headless and minimal browsers often lack an emoji font.
+                verdict = {None: "", True: " — **right**", False: " — **wrong**"}[reply.correct]
                 faith = "" if reply.faithfulness is None else f" _(faithfulness {reply.faithfulness:+.2f})_"
                 name, text = escape_markdown(reply.model_name), escape_markdown(reply.text)
                 parts.append(f"**{name}:** {text}{verdict}{faith}")
