@@ -50,6 +50,12 @@ def _distillation_delta(chain: list[dict]) -> list[str]:
     return [*rows, ""]
 
 
+def _scene_count(dataroot: str | None, version: str) -> str:
+    """Scenes of the split a run used, read from its table: the script's default may be overridden."""
+    table = Path(dataroot or "") / version / "scene.json"
+    return str(len(json.loads(table.read_text(encoding="utf-8")))) if table.is_file() else "N"
+
+
 def _budget(config: dict) -> str:
     stages = ("detect", "align", "distill", "plan")
     return ", ".join(f"{s} {config[s]['loop']['epochs']:g} epoch(s)" for s in stages if s in config)
@@ -60,6 +66,8 @@ def model_card(directory: Path) -> str:
     prov = config["config"]["provenance"]
     chain = [*prov.get("chain", []), {k: v for k, v in prov.items() if k != "chain"}]
     total_min = sum(s["wall_s"] for s in chain) / 60
+    train_scenes = _scene_count(prov["data"], prov["version"])
+    val_scenes = _scene_count(prov.get("val_data"), "v1.0-val")
     llm = config["llm"]
     lines = [
         f"# {directory.name}",
@@ -76,8 +84,8 @@ def model_card(directory: Path) -> str:
         "```",
         "",
         "`bash scripts/train_shipped.sh` runs the whole chain, including the data generation "
-        "(`python -m model.data.world --out data/train --split train --scenes 3`, "
-        "`--out data/val --split val --scenes 1`).",
+        f"(`python -m model.data.world --out {prov['data']} --split train --scenes {train_scenes}`, "
+        f"`--out {prov.get('val_data')} --split val --scenes {val_scenes}`).",
         "",
         f"## Data and time (total wall {total_min:.0f} min)",
         "",
