@@ -1,10 +1,12 @@
 """Benchmark the demo-world generator: time to write the demo split, images and samples per second.
 
-    .venv/bin/python bench/datagen.py [--workers 2] [--out DIR]
+    .venv/bin/python bench/datagen.py [--workers 2] [--repeats 3] [--out DIR] [--json-out PATH]
 
 Prints one JSON object. ``wall_s`` is the whole ``generate_split`` (simulation, rendering, JPEG and
-LIDAR files, tables, questions); ``cpu_s`` the CPU time of this process and its workers, which says
-what the run would take on an idle machine when ``load_average_1m`` shows the cores were shared.
+LIDAR files, tables, questions), the median of ``--repeats`` runs (each one in ``wall_s_runs``);
+``cpu_s`` the median CPU time of this process and its workers, which says what the run would take on
+an idle machine when ``load_average_1m`` shows the cores were shared. ``--scenes`` / ``--seconds``
+shrink the split (bench/run_all.py ``--quick``).
 ``per_frame_s`` times the three sensor functions on a few warm key frames of the first demo scene.
 """
 
@@ -14,6 +16,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import sys
 import tempfile
 import time
@@ -62,15 +65,23 @@ def per_frame_timings(frames: int = 3) -> dict[str, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs of the whole split")
+    parser.add_argument("--scenes", type=int, help="scenes in the split (default: the demo split's)")
+    parser.add_argument("--seconds", type=float, help="seconds per scene (default: the demo split's)")
     parser.add_argument("--out", type=Path, help="where to write the split (default: a temporary folder)")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
-    config = default_config("demo", workers=args.workers)
+    config = default_config("demo", workers=args.workers, scenes=args.scenes, seconds=args.seconds)
     load = os.getloadavg()[0]
+    walls, cpus = [], []
     with tempfile.TemporaryDirectory(prefix="bevlm-datagen-") as tmp:
         out = args.out or Path(tmp) / "data"
-        cpu0, start = _cpu_s(), time.perf_counter()
-        generate_split(out, config, overwrite=True, progress=False)
-        wall, cpu = time.perf_counter() - start, _cpu_s() - cpu0
+        for _ in range(args.repeats):
+            cpu0, start = _cpu_s(), time.perf_counter()
+            generate_split(out, config, overwrite=True, progress=False)
+            walls.append(time.perf_counter() - start)
+            cpus.append(_cpu_s() - cpu0)
+    wall, cpu = statistics.median(walls), statistics.median(cpus)
     samples = config.scenes * round(config.seconds * 2)
     images = samples * len(CAMERA_NAMES)
     result = {
@@ -82,7 +93,9 @@ def main() -> int:
         "workers": config.workers,
         "cpu_count": os.cpu_count(),
         "load_average_1m": round(load, 2),
+        "repeats": args.repeats,
         "wall_s": round(wall, 1),
+        "wall_s_runs": [round(w, 1) for w in walls],
         "cpu_s": round(cpu, 1),
         "samples_per_s": round(samples / wall, 3),
         "images_per_s": round(images / wall, 2),
@@ -90,6 +103,8 @@ def main() -> int:
         "per_frame_s": per_frame_timings(),
     }
     print(json.dumps(result, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result))
     return 0
 
 

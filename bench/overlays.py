@@ -1,6 +1,6 @@
 """Time the camera overlays against nuscenes-devkit's ``render_sample_data``; prints JSON.
 
-    .venv/bin/python bench/overlays.py [--repeats 20] [--devkit-repeats 3]
+    .venv/bin/python bench/overlays.py [--repeats 20] [--devkit-repeats 3] [--json-out PATH]
 
 One synthetic sample: six 800x450 JPEG images on disk and 40 boxes around the ego. Ours: decode the six
 images and draw the box wireframes (the like-for-like figure), plus the heatmap projection and the
@@ -43,6 +43,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20, help="timed runs of our overlays")
     parser.add_argument("--devkit-repeats", type=int, default=3, help="timed runs of the devkit (slow)")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     parser.add_argument("--devkit-worker", type=Path, help=argparse.SUPPRESS)  # internal: dataroot
     args = parser.parse_args()
     if args.devkit_worker is not None:
@@ -65,6 +66,8 @@ def main() -> None:
             ratio = round(devkit["render_sample_data_ms"] / result["ours"]["decode_and_boxes_ms"], 1)
         result["speedup_vs_devkit"] = ratio
     print(json.dumps(result, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Question-answer latency of BEVLM with SmolLM2 on this machine: prints one JSON object.
 
-    .venv/bin/python bench/qa_latency.py [--repeats 3] [--threads 2] [--skip-2500]
+    .venv/bin/python bench/qa_latency.py [--repeats 3] [--threads 2] [--skip-2500] [--json-out PATH]
 
 Every answer is exactly ``--max-new-tokens`` long (``min_new_tokens``). Times are medians over
 ``--repeats`` runs after one warm-up of each path (the first call in a process pays one-off allocation
@@ -28,6 +28,7 @@ import json  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -101,6 +102,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--max-new-tokens", type=int, default=20)
     parser.add_argument("--skip-2500", action="store_true", help="leave out the 2,500-token figures")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     r, n_new = args.repeats, args.max_new_tokens
@@ -231,6 +233,8 @@ def main() -> None:
     out["load_average_1min"] = os.getloadavg()[0]
     out["cpu_s"] = cpu_s
     print(json.dumps(_rounded(out), indent=1))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(_rounded(out)))
 
 
 def _rounded(value: object) -> object:

@@ -1,12 +1,13 @@
 """Time the demo world's renderer on one core; prints JSON.
 
-    .venv/bin/python bench/render.py [--frames 12] [--mosaic /tmp/render_mosaic.png]
+    .venv/bin/python bench/render.py [--frames 12] [--repeats 3] [--mosaic /tmp/render_mosaic.png]
 
 A hand-built street (four-lane road, sidewalks, a zebra crossing, buildings, trees, poles) with one agent
 of each of the ten detection classes around the ego. Each frame moves the ego 0.5 m forward and renders
 all six cameras; figures are images per second at 800x450 and 1600x900 (cameras only), LIDAR sweeps
 per second (32 x 1084 rays) and instance-id passes per second (six cameras at 0.25 x 800x450), each
-per wall-clock second and per CPU second of this process (the one-core figure on a busy machine).
+per wall-clock second and per CPU second of this process (the one-core figure on a busy machine),
+medians over ``--repeats`` passes over the frames.
 ``--mosaic`` also writes the six 800x450 images of the first frame as a 2x3 mosaic (front row:
 FRONT_LEFT, FRONT, FRONT_RIGHT; back row: BACK_LEFT, BACK, BACK_RIGHT).
 """
@@ -21,6 +22,7 @@ import argparse
 import functools
 import json
 import math
+import statistics
 import time
 from pathlib import Path
 
@@ -158,13 +160,15 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--repeats", type=int, default=3, help="timed passes over the frames")
     parser.add_argument("--mosaic", type=Path, default=None)
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     layout = street_layout()
     states = [street_state(0.5 * k, layout=layout) for k in range(args.frames)]
     T_ego_from_lidar = make_transform(rot_z(-math.pi / 2), LIDAR_MOUNT_EGO)
-    result: dict[str, float | int] = {"frames": args.frames}
+    rates: dict[str, list[float]] = {}
     for label, scale, frames in (
         ("800x450", 0.5, states),
         ("1600x900", 1.0, states[: max(1, args.frames // 3)]),
@@ -173,16 +177,25 @@ def main() -> None:
         images = render_cameras(frames[0], rig)  # warms the mesh and ground-map caches, as a writer would
         if label == "800x450" and args.mosaic is not None:
             cv2.imwrite(str(args.mosaic), cv2.cvtColor(mosaic(images), cv2.COLOR_RGB2BGR))
-        wall, cpu = _rates(functools.partial(render_cameras, rig=rig), frames, len(rig))
-        result[f"images_per_s_{label}"] = round(wall, 2)
-        result[f"images_per_cpu_s_{label}"] = round(cpu, 2)
+        for _ in range(args.repeats):
+            wall, cpu = _rates(functools.partial(render_cameras, rig=rig), frames, len(rig))
+            rates.setdefault(f"images_per_s_{label}", []).append(wall)
+            rates.setdefault(f"images_per_cpu_s_{label}", []).append(cpu)
     cast_lidar(states[0], T_ego_from_lidar)
-    wall, cpu = _rates(functools.partial(cast_lidar, T_ego_from_lidar=T_ego_from_lidar), states)
-    result["lidar_sweeps_per_s"], result["lidar_sweeps_per_cpu_s"] = round(wall, 2), round(cpu, 2)
+    id_rig = make_rig(0.5)
+    for _ in range(args.repeats):
+        wall, cpu = _rates(functools.partial(cast_lidar, T_ego_from_lidar=T_ego_from_lidar), states)
+        rates.setdefault("lidar_sweeps_per_s", []).append(wall)
+        rates.setdefault("lidar_sweeps_per_cpu_s", []).append(cpu)
+        wall, cpu = _rates(functools.partial(render_instance_ids, rig=id_rig), states)
+        rates.setdefault("id_passes_per_s", []).append(wall)
+        rates.setdefault("id_passes_per_cpu_s", []).append(cpu)
+    result: dict[str, float | int] = {"frames": args.frames, "repeats": args.repeats}
+    result |= {key: round(statistics.median(values), 2) for key, values in rates.items()}
     result["lidar_points_per_sweep"] = len(cast_lidar(states[0], T_ego_from_lidar).points_lidar)
-    wall, cpu = _rates(functools.partial(render_instance_ids, rig=make_rig(0.5)), states)
-    result["id_passes_per_s"], result["id_passes_per_cpu_s"] = round(wall, 2), round(cpu, 2)
     print(json.dumps(result))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 checkpoints would take at the planned split size. Prints one JSON object.
 
     python bench/train_speed.py [--data DIR] [--preset cpu] [--samples 3] [--scenes 6 --seconds 20]
+        [--json-out PATH]
 
 Each stage is built exactly as ``python -m model.train`` builds it (untrained weights: the cost does not
 depend on them) and timed per sample: forward + backward of the stage's loss (what a training step is
@@ -20,9 +21,11 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
+import atexit
 import json
 import math
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -82,12 +85,14 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=3, help="timed samples per stage (after one warm-up)")
     parser.add_argument("--scenes", type=int, default=6, help="planned train split: scenes")
     parser.add_argument("--seconds", type=float, default=20.0, help="planned train split: seconds per scene")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
 
     config = preset(args.preset)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     tmp = Path(tempfile.mkdtemp(prefix="train-speed-"))
+    atexit.register(shutil.rmtree, tmp, True)  # the split and stage artifacts (tens of MB), also on errors
     data = args.data
     if data is None:
         data = tmp / "data"
@@ -180,6 +185,8 @@ def main() -> int:
         "checkpoints_mb_total": round(2 * size_mb, 2),
     }
     print(json.dumps(result, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result))
     return 0 if all(math.isfinite(x) for t in timings.values() for x in t["per_sample_s"]) else 1
 
 

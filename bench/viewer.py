@@ -1,6 +1,7 @@
 """Time the viewer server-side; prints JSON.
 
     .venv/bin/python bench/viewer.py [--dataroot data/demo] [--llm smollm2] [--switches 10] [--questions 3]
+        [--skip-overlays] [--json-out PATH]
 
 - ``sample_switch_ms``: a tab switching key frame (images loaded and resized, boxes and heatmap drawn
   on the six cameras, the mosaic encoded, boxes / frustum images / LIDAR / ground heatmap pushed to the
@@ -46,6 +47,7 @@ def main() -> None:
     parser.add_argument("--questions", type=int, default=3, help="follow-up questions timed per variant")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-overlays", action="store_true", help="leave out the devkit comparison")
+    parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
 
     import torch
@@ -72,6 +74,8 @@ def main() -> None:
     if not args.skip_overlays:
         result["overlays"] = _time_overlays()
     print(json.dumps(result, indent=2))
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(result))
 
 
 def _backend(args):
