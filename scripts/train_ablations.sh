@@ -31,3 +31,6 @@ done
 for d in avg_pool concat conv depthwise_conv; do
   stage align $A/downsample_$d --init runs/detect --config $C/downsample_$d.json
 done
+# Image tokens: align on the encoder's own six-camera features (the paper's I_UniAD tokens, pooled to
+# 3x6 per camera = 108 tokens) instead of BEV tokens.
+stage align $A/image_tokens --init runs/detect --config $C/image_tokens.json

@@ -177,7 +177,7 @@ def test_image_tokens_take_the_coarsest_level_camera_major() -> None:
     tokenizer = ImageTokenizer(ImageTokenConfig(channels=32))
     tokens = tokenizer([fine, coarse])
     assert tokens.shape == (2, 6 * 2 * 3, 32)
-    assert ImageTokenizer.token_grid([fine, coarse]) == (6, 2, 3)
+    assert tokenizer.token_grid([fine, coarse]) == (6, 2, 3)
     cam, row, col = 4, 1, 2
     expected = coarse[1, cam, :, row, col] + tokenizer.camera_embed[cam]
     assert torch.allclose(tokens[1, cam * 6 + row * 3 + col], expected)

@@ -55,6 +55,17 @@ class BackboneConfig:
         base = tuple(STAGE_STRIDES[s] for s in self.fpn_stages)
         return base + tuple(base[-1] * 2 ** (i + 1) for i in range(self.fpn_extra_levels))
 
+    def level_hw(self, image_hw: tuple[int, int]) -> tuple[tuple[int, int], ...]:
+        """(h, w) of each returned level for (H, W) input images, finest first. Every stride-2 layer
+        (the 7x7 stem conv, the 3x3 max pool and convs, all padded) maps a side n to ceil(n / 2)."""
+        out = []
+        for stride in self.level_strides:
+            h, w = image_hw
+            for _ in range(stride.bit_length() - 1):  # log2(stride) halvings
+                h, w = -(-h // 2), -(-w // 2)
+            out.append((h, w))
+        return tuple(out)
+
 
 class BasicBlock(nn.Module):
     """ResNet's two-conv residual block; a 1x1 projection on the shortcut when the shape changes."""

@@ -16,6 +16,11 @@ into a KV cache (:class:`BevPrefix`) that :meth:`BevLM.answer` reuses for each q
 the placeholder ids are. The learned ``<bev>``/``</bev>`` rows live in :class:`BevMarkers`, a small
 module of their own: the LLM's embedding table stays frozen and unmodified (the ids of the added
 tokens may even lie beyond it), so one loaded LLM can be shared by several BevLMs.
+
+With ``tokens=TokenSource.IMAGE`` the same prompt carries the paper's image tokens instead (I_UniAD: the
+encoder's own six-camera features before BEV fusion, ``model.bev.image_tokens``), wrapped in the same
+``<bev> ... </bev>`` markers as the paper wraps both kinds; ``encode`` and ``tokens`` keep their roles,
+so callers work unchanged for either source.
 """
 
 from __future__ import annotations
@@ -32,8 +37,10 @@ from transformers.cache_utils import Cache, DynamicLayer
 from transformers.integrations.sdpa_attention import repeat_kv, sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
+from model.bev.image_tokens import ImageTokenConfig, ImageTokenizer
+from model.data.sample import CAMERA_NAMES
 from model.lm.llm import LoadedLlm
-from model.lm.projector import MlpProjector, ProjectorConfig, TokenDownsampler, grid_to_tokens
+from model.lm.projector import MlpProjector, ProjectorConfig, TokenDownsampler, TokenSource, grid_to_tokens
 
 BEV_OPEN = "<bev>"
 BEV_CLOSE = "</bev>"
@@ -172,6 +179,11 @@ class BevLmConfig:
     bev_hw: tuple[int, int] = (50, 50)  # the encoder's output grid (rows, cols)
     projector: ProjectorConfig = ProjectorConfig()
     system_prompt: str = SYSTEM_PROMPT
+    tokens: TokenSource = TokenSource.BEV
+    # Image tokens only: the encoder's coarsest FPN level (h, w) per camera, and the per-camera grid it is
+    # pooled to (None: unpooled). ``projector.downsample``/``token_grid`` then go unused.
+    image_hw: tuple[int, int] = (7, 13)
+    image_token_grid: tuple[int, int] | None = (3, 6)
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
@@ -180,7 +192,8 @@ class Answer:
     tokens: list[str]  # each answer token decoded on its own, for display
     token_ids: list[int]  # the stop token is not included
     # (T, layers, heads, h, w) float32: softmax attention of the query that predicted each answer token,
-    # over the BEV token grid (a slice of rows that sum to 1 over all keys). None if not captured.
+    # over the token grid (``BevLM.token_grid``; a slice of rows that sum to 1 over all keys). None if
+    # not captured.
     attention: torch.Tensor | None
     logprob: float  # sum of log p(token) over token_ids (greedy), the stop token excluded
     finished: bool  # True when the stop token ended the answer, False when max_new_tokens did
@@ -219,18 +232,32 @@ class BevMarkers(nn.Module):
 
 
 class BevLM(nn.Module):
-    """Encoder (any module mapping a batch to (B, C, H, W)), downsampler, projector, frozen LLM."""
+    """Encoder (a ``BevEncoder``, or any module mapping a batch to (B, C, H, W) for BEV tokens),
+    downsampler (BEV tokens) or image tokenizer (image tokens), projector, frozen LLM."""
 
     def __init__(self, encoder: nn.Module | None, llm: LoadedLlm, config: BevLmConfig = BevLmConfig()):
         super().__init__()
         self.config = config
         self.llm_info = llm
         self.encoder = encoder
-        proj = config.projector
-        self.downsampler = TokenDownsampler(
-            proj.downsample, config.bev_channels, config.bev_hw, proj.token_grid
-        )
-        self.projector = MlpProjector(self.downsampler.out_channels, llm.hidden_size)
+        # Exactly one of the two is set, by ``config.tokens``.
+        self.downsampler: TokenDownsampler | None = None
+        self.image_tokenizer: ImageTokenizer | None = None
+        if config.tokens is TokenSource.BEV:
+            proj = config.projector
+            self.downsampler = TokenDownsampler(
+                proj.downsample, config.bev_channels, config.bev_hw, proj.token_grid
+            )
+            projector_in = self.downsampler.out_channels
+        else:
+            grid = config.image_token_grid
+            if grid is not None and (grid[0] > config.image_hw[0] or grid[1] > config.image_hw[1]):
+                raise ValueError(
+                    f"image token grid {grid} is larger than the image features {config.image_hw}"
+                )
+            self.image_tokenizer = ImageTokenizer(ImageTokenConfig(config.bev_channels, grid))
+            projector_in = config.bev_channels
+        self.projector = MlpProjector(projector_in, llm.hidden_size)
         self.llm = llm.model
         self.tokenizer = llm.tokenizer
         self.llm.requires_grad_(False)
@@ -253,7 +280,12 @@ class BevLM(nn.Module):
 
     @property
     def token_grid(self) -> tuple[int, int]:
-        return self.config.projector.token_grid
+        """(h, w) of the LLM tokens, h * w of them in sequence order. Image tokens: the six cameras'
+        (h_c, w_c) grids stacked top to bottom in CAMERA_NAMES order, (6 * h_c, w_c)."""
+        if self.config.tokens is TokenSource.BEV:
+            return self.config.projector.token_grid
+        h, w = self.config.image_token_grid or self.config.image_hw
+        return len(CAMERA_NAMES) * h, w
 
     @property
     def num_bev_tokens(self) -> int:
@@ -276,11 +308,13 @@ class BevLM(nn.Module):
 
     def trainable_modules(self) -> dict[str, nn.Module]:
         """What a checkpoint saves (the LLM is referenced by name and hash, not stored)."""
-        modules: dict[str, nn.Module] = {
-            "downsampler": self.downsampler,
-            "projector": self.projector,
-            "bev_markers": self.bev_markers,
-        }
+        modules: dict[str, nn.Module] = {}
+        if self.downsampler is not None:
+            modules["downsampler"] = self.downsampler
+        if self.image_tokenizer is not None:
+            modules["image_tokenizer"] = self.image_tokenizer  # its camera embedding is learned
+        modules["projector"] = self.projector
+        modules["bev_markers"] = self.bev_markers
         if self.encoder is not None:
             modules["encoder"] = self.encoder
         return modules
@@ -290,19 +324,35 @@ class BevLM(nn.Module):
     def encode(
         self, batch, prev_bev: torch.Tensor | None = None, T_prev_ego_from_cur_ego=None
     ) -> torch.Tensor:
-        """Camera batch -> BEV features (B, C, H, W) through the encoder."""
+        """Camera batch -> what :meth:`tokens` takes: BEV features (B, C, H, W) through the encoder, or
+        for image tokens the coarsest FPN level (B, 6, C, h, w) of its backbone. The image path reads
+        the current images only, so it ignores ``prev_bev`` (history enters the BEV fusion alone)."""
         if self.encoder is None:
-            raise RuntimeError("this BevLM has no encoder; pass BEV features to tokens() directly")
+            raise RuntimeError("this BevLM has no encoder; pass its features to tokens() directly")
+        if self.config.tokens is TokenSource.IMAGE:
+            return self.encoder.image_features(batch.images)[-1]  # (B, 6, C, h, w)
         if prev_bev is None:
             return self.encoder(batch)
         return self.encoder(batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=T_prev_ego_from_cur_ego)
 
-    def tokens(self, bev: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) BEV features -> (B, N, hidden) LLM input tokens, N = h * w row-major."""
-        C, (H, W) = self.config.bev_channels, self.config.bev_hw
-        if bev.dim() != 4 or tuple(bev.shape[1:]) != (C, H, W):
-            raise ValueError(f"expected BEV features (B, {C}, {H}, {W}), got {tuple(bev.shape)}")
-        grid = self.downsampler(bev)  # (B, C', h, w)
+    def tokens(self, features: torch.Tensor) -> torch.Tensor:
+        """:meth:`encode`'s features -> (B, N, hidden) LLM input tokens in sequence order: BEV (B, C, H, W)
+        downsampled, row-major; or image features (B, 6, C, h, w) pooled, camera-major then row-major."""
+        C = self.config.bev_channels
+        if self.image_tokenizer is not None:
+            h, w = self.config.image_hw
+            if features.dim() != 5 or tuple(features.shape[1:]) != (len(CAMERA_NAMES), C, h, w):
+                raise ValueError(
+                    f"this BevLM reads image tokens: expected the coarsest image features (B, "
+                    f"{len(CAMERA_NAMES)}, {C}, {h}, {w}) from encode(), got {tuple(features.shape)}"
+                )
+            tokens = self.image_tokenizer.level_tokens(features)  # (B, 6*h'*w', C)
+            return self.projector(tokens).to(self._llm_dtype)  # (B, N, hidden)
+        assert self.downsampler is not None
+        H, W = self.config.bev_hw
+        if features.dim() != 4 or tuple(features.shape[1:]) != (C, H, W):
+            raise ValueError(f"expected BEV features (B, {C}, {H}, {W}), got {tuple(features.shape)}")
+        grid = self.downsampler(features)  # (B, C', h, w)
         return self.projector(grid_to_tokens(grid)).to(self._llm_dtype)  # (B, N, hidden)
 
     # ----- prompt pieces

@@ -1,5 +1,6 @@
 """BEV feature map -> LLM tokens: the five token downsamplers of the paper's ablation (Table
-"Ablation on BEV Token Downsampling") and InternVL's MLP projector {LayerNorm, Linear, GELU, Linear}.
+"Ablation on BEV Token Downsampling") and InternVL's MLP projector {LayerNorm, Linear, GELU, Linear};
+and :class:`TokenSource`, the choice between BEV tokens and image tokens that the projector reads.
 
 Tokens are the downsampled grid flattened row-major, so token ``i`` is cell ``(i // cols, i % cols)``
 of the token grid, with the project's BEV orientation (row 0 = far front, col 0 = far left).
@@ -13,6 +14,13 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+
+class TokenSource(enum.Enum):
+    """What the LLM reads about the scene."""
+
+    BEV = "bev"  # the BEV grid through a downsampler (BEVLM)
+    IMAGE = "image"  # the encoder's coarsest FPN level of the six cameras (the paper's I_UniAD tokens)
 
 
 class Downsample(enum.Enum):

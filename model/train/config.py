@@ -29,7 +29,7 @@ from model.bev.encoder import BevEncoderConfig
 from model.bev.planner import PlannerConfig
 from model.data.drivelm import QA_CATEGORIES
 from model.data.geometry import BevGrid
-from model.lm.projector import Downsample, ProjectorConfig
+from model.lm.projector import Downsample, ProjectorConfig, TokenSource
 
 
 class ConfigError(ValueError):
@@ -191,6 +191,13 @@ class ModelConfig:
     # history and without gradients) aligned by ego motion. Without it the temporal self-attention
     # attends to the current queries only.
     history: bool = True
+    # What the LLM reads: the BEV grid (BEVLM; ``projector`` downsamples it) or the encoder's own
+    # six-camera image features before BEV fusion (the paper's I_UniAD tokens, ``model.bev.image_tokens``).
+    tokens: TokenSource = TokenSource.BEV
+    # Image tokens only: each camera's coarsest FPN level adaptively max-pooled to (h, w), 6*h*w tokens.
+    # (3, 6) = 108 sits near the BEV path's 10x10 = 100, so the two compare at one token budget (the
+    # full level at 224x400 is 7x13 per camera, 546 tokens); None: the full level, as the paper.
+    image_token_grid: tuple[int, int] | None = (3, 6)
 
     def __post_init__(self) -> None:
         enc, det = self.encoder, self.detection
@@ -199,6 +206,19 @@ class ModelConfig:
                 "model.detection.grid and in_channels must equal model.encoder.grid and embed_dim "
                 f"(got grid {det.grid} vs {enc.grid}, channels {det.in_channels} vs {enc.embed_dim})"
             )
+        grid = self.image_token_grid
+        if self.tokens is TokenSource.IMAGE and grid is not None:
+            h, w = self.image_feature_hw
+            if not (1 <= grid[0] <= h and 1 <= grid[1] <= w):
+                raise ConfigError(
+                    f"model.image_token_grid {list(grid)} must lie within the coarsest image features "
+                    f"{h}x{w} per camera (model.encoder.image_hw {list(enc.image_hw)})"
+                )
+
+    @property
+    def image_feature_hw(self) -> tuple[int, int]:
+        """(h, w) per camera of the coarsest FPN level at the encoder's input size: the image tokens' map."""
+        return self.encoder.backbone.level_hw(self.encoder.image_hw)[-1]
 
 
 @dataclass(frozen=True)
@@ -271,6 +291,7 @@ def tiny_preset() -> TrainConfig:
             projector=ProjectorConfig(downsample=Downsample.MAX_POOL, token_grid=(4, 4)),
             llm="tiny",
             history=True,
+            image_token_grid=(1, 2),  # the whole coarsest level of 32x64 images
         ),
         detect=DetectConfig(loop=loop, optim=OptimConfig(lr=3e-3, warmup_steps=0)),
         align=AlignConfig(loop=loop, optim=OptimConfig(lr=3e-3), max_qa_per_sample=4),
