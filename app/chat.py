@@ -8,18 +8,42 @@ from dataclasses import dataclass, field
 
 MAX_QUESTION_CHARS = 2000  # longer input is refused with a message, not sent to the model
 
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
+# Characters that are never shown: C0/C1 controls (except those str.split() counts as whitespace, which
+# stay whitespace), and the bidirectional marks, overrides and isolates, which can make displayed text
+# read differently from what it is.
+_UNSHOWN = re.compile(r"[\x00-\x08\x0e-\x1b\x7f-\x84\x86-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+_SURROGATE = re.compile(r"[\ud800-\udfff]")  # only as unpaired halves in a str; not encodable as UTF-8
+# Markdown syntax characters, backslash-escaped. & < > are HTML-escaped instead (a backslash before an
+# entity would show the entity's text), and " ' are harmless outside HTML attributes.
+_MARKDOWN_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+\-!|~=$^])")
+# viser renders with remark-gfm, which turns bare URLs and e-mail addresses into links *after* parsing,
+# so escapes cannot stop it: a word joiner breaks the patterns it looks for (www., scheme://, x@y).
+_AUTOLINK = re.compile(r"(?i)(?<=www)(?=\.)|(?<=:)(?=//)|(?<=@)")
+_WORD_JOINER = "\u2060"
 
 
 class QuestionError(ValueError):
     """A question the model is not asked, with the reason shown to the user."""
 
 
-def clean_question(text: str) -> str:
-    """Normalise user input: strip control characters and outer whitespace; refuse empty or huge input."""
+def safe_text(text: str) -> str:
+    """``text`` as it may be shown anywhere: unpaired surrogates become U+FFFD (so it encodes as UTF-8)
+    and control / bidirectional-override characters are dropped. Whitespace is left alone."""
+    return _UNSHOWN.sub("", _SURROGATE.sub("\ufffd", text))
+
+
+def clean_question(text: str | bytes) -> str:
+    """Normalise user input to one line of text: bytes must be UTF-8; control characters are dropped and
+    whitespace runs (newlines included) become one space. Empty or huge input is refused."""
+    if isinstance(text, bytes | bytearray):
+        try:
+            text = bytes(text).decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise QuestionError(f"the question is not UTF-8 text (byte {e.start} is invalid)") from None
     if not isinstance(text, str):
         raise QuestionError("the question must be text")
-    text = _CONTROL.sub(" ", text).strip()
+    # One line: a question has no use for layout, and a newline is where markdown blocks start.
+    text = " ".join(safe_text(text).split())
     if not text:
         raise QuestionError("type a question first")
     if len(text) > MAX_QUESTION_CHARS:
@@ -28,9 +52,16 @@ def clean_question(text: str) -> str:
 
 
 def escape_markdown(text: str) -> str:
-    """Make arbitrary text safe inside viser's markdown: HTML-escaped and markdown syntax neutralised."""
-    text = html.escape(text, quote=True)
-    return re.sub(r"([\\`*_{}\[\]()#+\-!|~>])", r"\\\1", text)
+    """Make arbitrary text safe inline in viser's markdown, which renders raw HTML unsanitised: one line,
+    markdown syntax escaped, HTML escaped, no autolinks. It renders as the text itself (whitespace
+    collapsed, unshown characters dropped, invisible word joiners added)."""
+    text = " ".join(safe_text(text).split())
+    text = _MARKDOWN_SYNTAX.sub(r"\\\1", text)
+    # "1. x" at the start would be a list item wherever the caller puts this at a line start ("1) x"
+    # cannot be: parentheses are escaped above).
+    text = re.sub(r"^([0-9]+)\.(?= |$)", r"\1\\.", text)
+    text = _AUTOLINK.sub(_WORD_JOINER, text)
+    return html.escape(text, quote=False)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ version folder holding ``sample.json``; the only top-level ``*.json`` naming "dr
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,8 +60,13 @@ class DatasetPaths:
 
 def resolve_dataset(dataroot: Path, version: str | None, drivelm: Path | None) -> DatasetPaths:
     """Concrete version and QA file for ``dataroot``; ConfigError naming the option to fix."""
-    if not dataroot.is_dir():
+    if not dataroot.exists():
         raise ConfigError(f"--dataroot {dataroot}: no such directory")
+    if not dataroot.is_dir():
+        raise ConfigError(f"--dataroot {dataroot}: not a directory (pass the folder holding the dataset)")
+    # Checked here, or a folder this user cannot list reads as one without any version in it.
+    if not os.access(dataroot, os.R_OK | os.X_OK):
+        raise ConfigError(f"--dataroot {dataroot}: not readable by this user; fix its permissions")
     if version is None:
         found = sorted(p.name for p in dataroot.iterdir() if (p / "sample.json").is_file())
         if len(found) != 1:

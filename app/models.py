@@ -1,7 +1,9 @@
 """The two BevLMs the viewer compares, baseline and distilled, on ONE frozen LLM held in memory once.
 
 Each comes from a checkpoint directory (``model.lm.checkpoint``: safetensors + config.json, loaded
-strictly, the LLM's content hash checked). Before training has produced them (issue 4) a missing
+strictly, the LLM's content hash checked). Image-token checkpoints (``model.tokens`` = image) load here
+too, for answering; the viewer itself needs BEV tokens to draw where the answer looked
+(:func:`check_viewable`). Before training has produced them (issue 4) a missing
 directory is not fatal: the model is built from the default ``ModelConfig`` with seeded random weights
 and :attr:`ModelSet.banner` says so, so the viewer can be tried end to end on day one.
 """
@@ -23,6 +25,7 @@ from model.data.geometry import BevGrid
 from model.lm.bevlm import BevLM
 from model.lm.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_info
 from model.lm.llm import LoadedLlm
+from model.lm.projector import TokenSource
 from model.train.config import ConfigError, ModelConfig, PlanConfig, apply_overrides, tiny_preset
 from model.train.stages import bevlm_config
 
@@ -46,6 +49,11 @@ class ViewerModel:
     source: str  # the checkpoint directory, or how the random weights were made
 
     @property
+    def has_bev_tokens(self) -> bool:
+        """Whether the LLM reads BEV tokens, so attention over them is a map on the ground plane."""
+        return self.config.tokens is TokenSource.BEV
+
+    @property
     def bev_grid(self) -> BevGrid:
         """The encoder's BEV grid (metric extent and cells)."""
         return self.config.encoder.grid
@@ -53,6 +61,8 @@ class ViewerModel:
     @property
     def token_grid(self) -> BevGrid:
         """The same extent at the LLM token resolution: the grid attention maps live on."""
+        if not self.has_bev_tokens:
+            raise ValueError(f"{self.name} ({self.source}) reads image tokens: its attention has no BEV grid")
         rows, cols = self.model.token_grid
         return self.bev_grid.with_cells(rows, cols)
 
@@ -62,7 +72,8 @@ class ViewerModel:
 
     @property
     def uses_history(self) -> bool:
-        return self.config.history
+        """Whether encoding takes the previous key frame's BEV (image tokens never read it)."""
+        return self.config.history and self.has_bev_tokens
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +92,17 @@ class ModelSet:
         if not self.untrained:
             return None
         return f"{' and '.join(self.untrained)}: {UNTRAINED_BANNER}"
+
+
+def check_viewable(models: ModelSet) -> None:
+    """ModelLoadError unless every model reads BEV tokens: the viewer draws attention over them on the
+    ground and in the cameras, which image tokens (one grid per camera, no BEV) do not give."""
+    for vm in models.models.values():
+        if not vm.has_bev_tokens:
+            raise ModelLoadError(
+                f"--{vm.name} {vm.source}: an image-token model (model.tokens = {vm.config.tokens.value!r}); "
+                "the viewer shows where an answer looked on the BEV and needs BEV-token checkpoints"
+            )
 
 
 def tiny_model_config() -> ModelConfig:
@@ -138,6 +160,10 @@ def _from_checkpoint(name: str, directory: Path, llm: LoadedLlm) -> ViewerModel:
         load_checkpoint(directory, modules, llm)
     except (CheckpointError, ConfigError) as e:
         raise ModelLoadError(f"--{name} {directory}: {e}") from e
+    except (OSError, ValueError, TypeError, KeyError, RuntimeError) as e:
+        # A config that validates but builds nothing sensible (torch refuses a size), or an unreadable
+        # file: still the checkpoint's fault, so say which one instead of a traceback.
+        raise ModelLoadError(f"--{name} {directory}: cannot load it ({type(e).__name__}: {e})") from e
     model.eval()
     return ViewerModel(name, model, config, trained=True, source=str(directory))
 

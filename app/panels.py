@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import viser
 
-from app.chat import escape_markdown
+from app.chat import escape_markdown, safe_text
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
 from app.overlays import camera_mosaic
 from app.qa import Method
@@ -55,6 +55,7 @@ GROUND_LABELS = {
     GroundMap.DISTILLED: "distilled",
 }
 BRAND_RGB = (44, 110, 190)
+PENDING_CHARS = 300  # of the question being answered, echoed above the progress bar
 
 
 class TabUi:
@@ -352,7 +353,7 @@ class TabUi:
         index = int(option.split(".", 1)[0]) - 1
         questions = self.session.drivelm_questions()
         if 0 <= index < len(questions):
-            self.question.value = questions[index].question
+            self.question.value = safe_text(questions[index].question)
 
     def _start_ask(self) -> None:
         text = str(self.question.value)
@@ -362,7 +363,8 @@ class TabUi:
         self._say("")
         self.ask_button.disabled = True
         self.progress.visible = self.progress_text.visible = True
-        self._pending = f"**Q:** {escape_markdown(text.strip())}  \n" if text.strip() else ""
+        shown = " ".join(text[:PENDING_CHARS].split())  # a huge paste is refused by the Session anyway
+        self._pending = f"**Q:** {escape_markdown(shown)}  \n" if shown else ""
         self.progress_text.content = f"{self._pending}_queued…_"
         self._ask_thread = threading.Thread(
             target=self._guard(self._ask), args=(text,), name="bevlm-ask", daemon=True
@@ -531,12 +533,13 @@ def _secs(seconds: float) -> str:
 
 
 def _question_option(i: int, question: str) -> str:
+    question = " ".join(safe_text(question).split())  # from the QA file: one line, encodable
     short = question if len(question) <= 70 else question[:67] + "…"
     return f"{i + 1}. {short}"
 
 
 def _token_option(i: int, token: str) -> str:
-    shown = token.replace("\n", "⏎").strip() or "␣"
+    shown = safe_text(token.replace("\n", "⏎")).strip() or "␣"
     return f"{i + 1}. {shown}"
 
 

@@ -1,7 +1,8 @@
 """A self-contained HTML report of a viewer session, for sharing: no scripts, no outside requests.
 
 Images are embedded as base64 data URIs (camera mosaics as JPEG, BEV maps as PNG) and every piece of
-user or model text is HTML-escaped.
+user, data or model text is HTML-escaped (after :func:`app.chat.safe_text`, so the file always encodes
+as UTF-8).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from app.chat import safe_text
 from app.heatmap import (
     DIVERGING,
     TURBO,
@@ -70,7 +72,7 @@ def build_report(entries: Sequence[ReportEntry], title: str = "BEVLM Viewer sess
 <head>
 <meta charset="utf-8">
 <meta http-equiv="Content-Security-Policy" content="{_CSP}">
-<title>{html.escape(title)}</title>
+<title>{_escape(title)}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; color: #222; }}
 section {{ border-top: 1px solid #ccc; padding-top: 1em; margin-top: 2em; }}
@@ -83,7 +85,7 @@ figcaption {{ font-size: 0.9em; color: #555; }}
 </style>
 </head>
 <body>
-<h1>{html.escape(title)}</h1>
+<h1>{_escape(title)}</h1>
 {body}
 </body>
 </html>
@@ -91,7 +93,7 @@ figcaption {{ font-size: 0.9em; color: #555; }}
 
 
 def _entry_html(number: int, entry: ReportEntry) -> str:
-    e = html.escape
+    e = _escape
     parts = [
         "<section>",
         f"<h2>Question {number}</h2>",
@@ -130,8 +132,8 @@ def _bev_figure(caption: str, bev_map: np.ndarray, scale: ColorScale, cmap: Colo
     image = render_bev_image(bev_map, scale, cmap, extent)
     label = f"{caption} (scale {scale.vmin:.3g} to {scale.vmax:.3g}; ego facing up)"
     return (
-        f'<figure><img alt="{html.escape(caption)}" src="{_data_uri(image, ".png")}">'
-        f"<figcaption>{html.escape(label)}</figcaption></figure>"
+        f'<figure><img alt="{_escape(caption)}" src="{_data_uri(image, ".png")}">'
+        f"<figcaption>{_escape(label)}</figcaption></figure>"
     )
 
 
@@ -150,6 +152,11 @@ def render_bev_image(
     cv2.fillPoly(image, [triangle], (255, 255, 255))
     cv2.polylines(image, [triangle], True, (0, 0, 0), 1, cv2.LINE_AA)
     return image
+
+
+def _escape(text: str) -> str:
+    """Text for an HTML element or a quoted attribute value."""
+    return html.escape(safe_text(text), quote=True)
 
 
 def _data_uri(image_rgb: np.ndarray, ext: str) -> str:

@@ -28,10 +28,10 @@ import cv2
 import numpy as np
 import torch
 
-from app.chat import Conversation, ModelReply, QuestionError, Turn, clean_question
+from app.chat import Conversation, ModelReply, QuestionError, Turn, clean_question, safe_text
 from app.config import DatasetPaths
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, difference_map, shared_scale, symmetric_scale
-from app.models import BASELINE, DISTILLED, ModelSet
+from app.models import BASELINE, DISTILLED, ModelSet, check_viewable
 from app.overlays import camera_mosaic, overlay_sample
 from app.qa import Method, Progress, QaAnswer, QaBusy, QaService
 from app.report import ModelAnswer, ReportEntry, build_report
@@ -208,6 +208,21 @@ def _question_key(text: str) -> str:
     return " ".join(text.lower().split())
 
 
+@dataclass(frozen=True, eq=False)
+class SplitData:
+    """The tables and the QA file a Backend serves."""
+
+    dataset: NuScenes
+    drivelm: DriveLMFile | None
+
+
+def read_split(paths: DatasetPaths) -> SplitData:
+    """Read and check the nuScenes tables and the DriveLM file; DataError naming the file and field."""
+    dataset = NuScenes(paths.dataroot, paths.version)
+    drivelm = load_drivelm(paths.drivelm) if paths.drivelm is not None else None
+    return SplitData(dataset, drivelm)
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -225,6 +240,7 @@ class Backend:
         max_new_tokens: int = 32,
         image_cache_samples: int = 48,
     ) -> None:
+        check_viewable(models)  # before the worker starts: ModelLoadError naming the checkpoint
         self.dataset = dataset
         self.models = models
         self.scenes: list[SceneInfo] = dataset.scenes()
@@ -250,9 +266,8 @@ class Backend:
     @classmethod
     def open(cls, paths: DatasetPaths, models: ModelSet, **kwargs) -> Backend:
         """Read the split and the QA file (DataError naming the file on bad data)."""
-        dataset = NuScenes(paths.dataroot, paths.version)
-        drivelm = load_drivelm(paths.drivelm) if paths.drivelm is not None else None
-        return cls(dataset, drivelm, models, **kwargs)
+        split = read_split(paths)
+        return cls(split.dataset, split.drivelm, models, **kwargs)
 
     @property
     def banner(self) -> str | None:
@@ -270,7 +285,7 @@ class Backend:
             return self._scene_by_name[name]
         except KeyError:
             raise SessionError(
-                f"no scene named {name!r}; the split has {', '.join(self.scene_names())}"
+                f"no scene named {_shown(name)}; the split has {', '.join(self.scene_names())}"
             ) from None
 
     def scene_samples(self, scene: SceneInfo) -> list[str]:
@@ -369,7 +384,7 @@ class Session:
             if self._scene is None:
                 raise SessionError("open a scene first")
             if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(self._tokens):
-                raise SessionError(f"sample index {index!r} is outside 0..{len(self._tokens) - 1}")
+                raise SessionError(f"sample index {_shown(index)} is outside 0..{len(self._tokens) - 1}")
             self._index = index
             self.token = None
         return self.view()
@@ -420,7 +435,7 @@ class Session:
             return
         tokens = self.answer_tokens()
         if not isinstance(token, int) or not 0 <= token < len(tokens):
-            raise SessionError(f"answer token {token!r} is outside 0..{len(tokens) - 1}")
+            raise SessionError(f"answer token {_shown(token)} is outside 0..{len(tokens) - 1}")
         self.token = token
 
     def answer_tokens(self) -> list[str]:
@@ -438,25 +453,32 @@ class Session:
 
     def drivelm_questions(self) -> list[DriveLMQuestion]:
         """This key frame's DriveLM questions in DriveLM's category order (empty without a QA file)."""
-        token = self.sample_token
-        frame = self.backend.key_frame(token) if token is not None else None
+        return self._drivelm_questions(self.sample_token)
+
+    def ground_truth(self, question: str) -> DriveLMQuestion | None:
+        """The shown key frame's DriveLM question matching ``question`` (case and spacing aside)."""
+        return self._ground_truth(self.sample_token, question)
+
+    def _drivelm_questions(self, sample_token: str | None) -> list[DriveLMQuestion]:
+        frame = self.backend.key_frame(sample_token) if sample_token is not None else None
         if frame is None:
             return []
         return [
             DriveLMQuestion(c, item.question, item.answer) for c, item in frame.all_qa() if c in QA_CATEGORIES
         ]
 
-    def ground_truth(self, question: str) -> DriveLMQuestion | None:
+    def _ground_truth(self, sample_token: str | None, question: str) -> DriveLMQuestion | None:
+        # The question was cleaned to one line; the QA file's may hold newlines or control characters.
         key = _question_key(question)
-        for q in self.drivelm_questions():
-            if _question_key(q.question) == key and q.answer is not None:
+        for q in self._drivelm_questions(sample_token):
+            if _question_key(safe_text(q.question)) == key and q.answer is not None:
                 return q
         return None
 
     # -- asking ---------------------------------------------------------------------------------
 
     def ask(
-        self, question: str, progress: Progress | None = None, with_faithfulness: bool = True
+        self, question: str | bytes, progress: Progress | None = None, with_faithfulness: bool = True
     ) -> TurnResult:
         """Ask the chosen model(s) about the shown sample; blocks until answered. Never raises."""
         t0 = time.perf_counter()
@@ -464,7 +486,7 @@ class Session:
         try:
             text = clean_question(question)
         except QuestionError as e:
-            return TurnResult(TurnStatus.INVALID, str(e), str(question)[:200], token)
+            return TurnResult(TurnStatus.INVALID, str(e), safe_text(str(question)[:200]), token)
         if not token:
             return TurnResult(TurnStatus.INVALID, "open a scene first", text, token)
         with self._lock:
@@ -486,7 +508,8 @@ class Session:
         finally:
             with self._lock:
                 self._asking = False
-        gt = self.ground_truth(text)
+        # The sample asked about, not the one shown now: the tab may have moved on while the model worked.
+        gt = self._ground_truth(token, text)
         truth = gt.answer if gt is not None else None
         answers = tuple(
             TurnAnswer(qa.model_name, qa, judge_answer(qa.answer.text, truth) if truth is not None else None)
@@ -508,7 +531,8 @@ class Session:
                     record.faith[self._default_faith_key(a.model_name)] = a.qa.faithfulness.score
             self._records.append(record)
             for old in self._records[:-MAX_LIVE_TURNS]:
-                old.live, old.maps = False, {}
+                if old.live:  # the attention tensors are most of a turn's memory (MBs with SmolLM2)
+                    old.live, old.maps, old.result = False, {}, _without_attention(old.result)
             self.token = None
             self.conversation.add(
                 Turn(
@@ -750,7 +774,8 @@ def _enum(kind: type[enum.Enum], value: object, what: str):
     try:
         return kind(value)
     except ValueError:
-        raise SessionError(f"unknown {what} {value!r}; choose one of {[m.value for m in kind]}") from None
+        choices = [m.value for m in kind]
+        raise SessionError(f"unknown {what} {_shown(value)}; choose one of {choices}") from None
 
 
 def _wait(submit: Callable[[], Future]):
@@ -764,6 +789,28 @@ def _wait(submit: Callable[[], Future]):
     except Exception as e:
         log.exception("model job failed")
         raise SessionError(f"the model failed: {_describe(e)}") from e
+
+
+def _without_attention(result: TurnResult) -> TurnResult:
+    """``result`` without the per-token attention tensors (the whole-answer map stays)."""
+    answers = tuple(
+        dataclasses.replace(
+            a,
+            qa=dataclasses.replace(
+                a.qa,
+                answer=dataclasses.replace(a.qa.answer, attention=None),
+                attention=dataclasses.replace(a.qa.attention, per_token=None, per_token_bev_share=None),
+            ),
+        )
+        for a in result.answers
+    )
+    return dataclasses.replace(result, answers=answers)
+
+
+def _shown(value: object, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for messages that echo user input."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _describe(error: BaseException) -> str:

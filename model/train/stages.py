@@ -4,7 +4,8 @@
 stage      trains                                              loss                       --init
 =========  ==================================================  =========================  ============
 detect     backbone + BEV encoder + detection head             detection                  (none)
-align      downsampler + projector + <bev>/</bev> rows         LLM cross-entropy (QA)     detect
+align      downsampler (image tokens: image tokenizer) +       LLM cross-entropy (QA)     detect
+           projector + <bev>/</bev> rows
 distill    encoder + detection head (lr), projector (lr)       CE + detection, equal w.   align
 rand-aux   as distill, plus a random decoder in the LLM's      CE + detection             detect/align
            place (trained)
@@ -12,15 +13,20 @@ plan       planning head on the frozen BEV                     L1 on 6 waypoints
 =========  ==================================================  =========================  ============
 
 Every stage's artifact is a ``model.lm.checkpoint`` directory (``model.safetensors`` + ``config.json``)
-with modules named ``encoder``, ``detection``, ``downsampler``, ``projector``, ``bev_markers``,
-``planner`` (those it has); its config is the run's whole :class:`TrainConfig` (keys ``model``,
-``plan``...) plus ``provenance`` (stage, data, init chain, command, steps, samples/s). ``plan`` keeps the
-modules of its init, so ``plan`` on the align output is the viewer's *baseline* and ``plan`` on the
-distill output its *distilled* model.
+with modules named ``encoder``, ``detection``, ``downsampler`` (or ``image_tokenizer`` when
+``model.tokens`` is image), ``projector``, ``bev_markers``, ``planner`` (those it has); its config is
+the run's whole :class:`TrainConfig` (keys ``model``, ``plan``...) plus ``provenance`` (stage, data,
+init chain, command, steps, samples/s). ``plan`` keeps the modules of its init, so ``plan`` on the
+align output is the viewer's *baseline* and ``plan`` on the distill output its *distilled* model.
 
 The encoder's temporal input, wherever it is used (training, caching, validation): the previous key
 frame's BEV computed from that frame's own images without history, in eval mode, without gradients
 (BEVFormer's ``obtain_history_bev`` with a queue of one).
+
+Image tokens (``model.tokens`` = image, the paper's I_UniAD tokens) are trained by align only: the
+frozen encoder's coarsest FPN level per sample takes the BEV's place (cached the same way), and the
+image tokenizer's camera embedding trains with the projector. Distill and rand-aux train the encoder
+through BEV tokens and refuse the setting.
 """
 
 from __future__ import annotations
@@ -62,12 +68,13 @@ from model.lm.checkpoint import (
     save_checkpoint,
 )
 from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm, state_dict_sha256
+from model.lm.projector import TokenSource
 from model.train.config import ConfigError, ModelConfig, TrainConfig, ValConfig, apply_overrides, config_diff
 from model.train.data import SplitItem, TrainSplit, select_qa, spread
 from model.train.loop import DistContext, ParamGroup, StepLoss
 
 STAGES: tuple[str, ...] = ("detect", "align", "distill", "rand-aux", "plan")
-PROJECTOR_MODULES = ("downsampler", "projector", "bev_markers")
+PROJECTOR_MODULES = ("downsampler", "projector", "bev_markers")  # of a BEV-token model
 
 
 # ---------------------------------------------------------------------------------------------
@@ -77,7 +84,12 @@ PROJECTOR_MODULES = ("downsampler", "projector", "bev_markers")
 def bevlm_config(model: ModelConfig) -> BevLmConfig:
     grid = model.encoder.grid
     return BevLmConfig(
-        bev_channels=model.encoder.embed_dim, bev_hw=(grid.rows, grid.cols), projector=model.projector
+        bev_channels=model.encoder.embed_dim,
+        bev_hw=(grid.rows, grid.cols),
+        projector=model.projector,
+        tokens=model.tokens,
+        image_hw=model.image_feature_hw,
+        image_token_grid=model.image_token_grid,
     )
 
 
@@ -124,21 +136,40 @@ def encode_items(
     return torch.stack(out)  # type: ignore[arg-type]
 
 
+def encode_image_items(
+    encoder: BevEncoder, split: TrainSplit, items: list[SplitItem], model: ModelConfig, device: torch.device
+) -> Tensor:
+    """The coarsest FPN level (B, 6, C, h, w) of ``items``' cameras: what image tokens are made of
+    (``BevLM.encode`` for ``TokenSource.IMAGE``). The backbone reads the current images only: no history."""
+    samples = [split.sample(item.token) for item in items]
+    return encoder.image_features(samples_to_batch(samples, model.encoder.image_hw).to(device).images)[-1]
+
+
 class FrozenBev:
-    """A frozen encoder's BEV per sample token, computed once (eval mode, no grad) and kept."""
+    """A frozen encoder's BEV per sample token, computed once (eval mode, no grad) and kept. With
+    ``source=TokenSource.IMAGE`` it keeps the image-token features instead (``encode_image_items``),
+    so either kind feeds ``BevLM.tokens``."""
 
     def __init__(
-        self, encoder: BevEncoder, split: TrainSplit, model: ModelConfig, device: torch.device, cache: bool
+        self,
+        encoder: BevEncoder,
+        split: TrainSplit,
+        model: ModelConfig,
+        device: torch.device,
+        cache: bool,
+        source: TokenSource = TokenSource.BEV,
     ):
         self.encoder, self.split, self.model, self.device, self.cache = encoder, split, model, device, cache
+        self.source = source
         self._store: dict[str, Tensor] = {}
 
     @torch.no_grad()
     def get(self, items: list[SplitItem]) -> Tensor:
         missing = [item for item in items if item.token not in self._store]
         if missing:
+            encode = encode_items if self.source is TokenSource.BEV else encode_image_items
             with eval_mode(self.encoder):
-                bev = encode_items(self.encoder, self.split, missing, self.model, self.device)
+                bev = encode(self.encoder, self.split, missing, self.model, self.device)
             if not self.cache:
                 fresh = {item.token: bev[j] for j, item in enumerate(missing)}
                 return torch.stack([fresh[item.token] for item in items])
@@ -187,7 +218,7 @@ def read_init(path: Path, config: TrainConfig, stage: str, needs: tuple[str, ...
     init_config = apply_overrides(TrainConfig(), train_saved, f"{path}/{CONFIG_FILE}: config")
     keys = ["encoder", "detection", "history"]
     if "projector" in info.modules and stage != "rand-aux":
-        keys += ["projector", "llm"]
+        keys += ["projector", "llm", "tokens", "image_token_grid"]
     diffs = [
         d
         for key in keys
@@ -214,6 +245,8 @@ def export_artifact(
     the two files are moved in: weights first, then the config holding their sha256, so a reader never
     pairs a new config with old weights unnoticed."""
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".export-*"):  # left by a process killed while exporting
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
     try:
         save_checkpoint(tmp / "artifact", modules, config=config, llm=llm)
@@ -338,7 +371,8 @@ class _QAStage(_StageBase):
     max_qa: int | None
 
     def _qa_loss(self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots) -> tuple[list[Tensor], int]:
-        """Per-sample mean CE over each sample's packed QA (B, C, H, W BEV in); and the QA count."""
+        """Per-sample mean CE over each sample's packed QA (``BevLM.tokens``' input: BEV (B, C, H, W) or
+        image features (B, 6, C, h, w)); and the QA count."""
         losses, n_qa = [], 0
         for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
             pairs = select_qa(
@@ -374,7 +408,9 @@ class AlignStage(_QAStage):
         self.bevlm.to(self.device)
         _freeze(self.encoder)
         _freeze(self.detection)
-        self.bev = FrozenBev(self.encoder, split, config.model, self.device, config.align.cache_bev)
+        self.bev = FrozenBev(
+            self.encoder, split, config.model, self.device, config.align.cache_bev, config.model.tokens
+        )
         self.categories = config.align.categories
         self.max_qa = config.align.max_qa_per_sample
         self.items = split.with_qa(self.categories)
@@ -382,7 +418,8 @@ class AlignStage(_QAStage):
 
     def param_groups(self) -> list[ParamGroup]:
         optim = self.config.align.optim
-        params = [p for name in PROJECTOR_MODULES for p in _named(name, self.bevlm.trainable_modules()[name])]
+        # The BevLM has no encoder here: its trainable modules are the token path alone.
+        params = [p for name, module in self.bevlm.trainable_modules().items() for p in _named(name, module)]
         return [ParamGroup("projector", params, optim.lr, optim.weight_decay)]
 
     def state_modules(self) -> dict[str, nn.Module]:
@@ -401,7 +438,8 @@ class AlignStage(_QAStage):
         return StepLoss(total=total, parts={"loss": float(total.detach()), "qa_per_sample": float(n_qa)})
 
     def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
-        source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+        model = self.config.model
+        source = FrozenBev(self.encoder, split, model, self.device, cache=False, source=model.tokens)
         return validate_qa(self.bevlm, source.get, split, val, self.config.seed)
 
 
@@ -703,6 +741,11 @@ def build_stage(
 ) -> Stage:
     if name not in STAGES:
         raise ConfigError(f"unknown stage {name!r}; choose one of {STAGES}")
+    if name in ("distill", "rand-aux") and config.model.tokens is not TokenSource.BEV:
+        raise ConfigError(
+            f"{name} trains the BEV encoder through BEV tokens; model.tokens = "
+            f"{config.model.tokens.value!r} is trained by align only"
+        )
     needs = INIT_NEEDS[name]
     if init_path is None and needs is not None:
         raise ConfigError(f"{name}: --init DIR is required (an artifact holding {list(needs)})")
