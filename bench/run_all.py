@@ -201,11 +201,19 @@ BENCHES: tuple[Bench, ...] = (
     Bench(
         name="concurrency",
         script="concurrency.py",
-        args=(),
-        quick_args=("--quick",),
-        repeats_flag="--repeats",
-        repeats=3,
-        medians="medians of {repeats} runs",
+        # 8 clients x 20 questions on SmolLM2 is ~160 serialized answers (minutes): one run, whose
+        # latency percentiles are over its answers.
+        args=("--clients", "8", "--questions", "20"),
+        quick_args=("--clients", "2", "--questions", "2"),
+        repeats_flag=None,
+        repeats=1,
+        medians="one run of 8 clients x 20 questions; p50/p95 over its answers",
+        headlines=(
+            Headline("answer p50", ("answer_latency_s", "p50"), "s"),
+            Headline("answer p95", ("answer_latency_s", "p95"), "s"),
+            Headline("with busy retries p95", ("latency_with_retries_s", "p95"), "s"),
+            Headline("throughput", ("answers_per_s",), "answers/s"),
+        ),
         timeout_s=1800,
     ),
 )
