@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from model.data.sample import CAMERA_NAMES, DataError
+from model.data.sample import CAMERA_NAMES, DataError, is_finite_number
 
 QA_CATEGORIES: tuple[str, ...] = ("perception", "prediction", "planning", "behavior")
 
@@ -47,10 +47,11 @@ SCENE_KEYS: tuple[str, ...] = ("scene_description", "key_frames")
 # ---------------------------------------------------------------------------------------------
 # Object tags
 
-_NUMBER = r"-?\d+(?:\.\d+)?"
-_TAG_RE = re.compile(rf"<c(\d+),(CAM_[A-Z_]+),({_NUMBER}),({_NUMBER})>")
+# ASCII digits only: re's \d also matches other scripts' digits, which int() and float() accept.
+_NUMBER = r"-?[0-9]+(?:\.[0-9]+)?"
+_TAG_RE = re.compile(rf"<c([0-9]+),(CAM_[A-Z_]+),({_NUMBER}),({_NUMBER})>")
 # Anything that starts like a tag; each candidate must then match _TAG_RE exactly.
-_TAG_CANDIDATE_RE = re.compile(r"<c\d+,[^<>]*>")
+_TAG_CANDIDATE_RE = re.compile(r"<c[0-9]+,[^<>]*>")
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,13 @@ def parse_tag(text: str) -> ObjectTag:
     match = _TAG_RE.fullmatch(text)
     if match is None or match.group(2) not in CAMERA_NAMES:
         raise DataError(f"malformed object tag {text!r} (expected <cN,CAM_NAME,x,y>)")
-    return ObjectTag(int(match.group(1)), match.group(2), float(match.group(3)), float(match.group(4)))
+    index, x, y = int(match.group(1)), float(match.group(3)), float(match.group(4))
+    # What format_tag refuses to write: the tag must survive str() and a write-back.
+    if index < 1:
+        raise DataError(f"object tag {text!r}: the index must be >= 1")
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise DataError(f"object tag {text!r}: coordinates beyond float range")
+    return ObjectTag(index, match.group(2), x, y)
 
 
 def parse_tags(text: str) -> list[ObjectTag]:
@@ -240,11 +247,19 @@ def read_text_file(path: Path) -> str:
 
 def read_json_file(path: Path) -> Any:
     """Parse a UTF-8 JSON file, with errors that name the file (and the line for bad JSON)."""
-    text = read_text_file(path)
+    return parse_json_text(read_text_file(path), path)
+
+
+def parse_json_text(text: str, where: Path | str) -> Any:
+    """``json.loads`` with every failure a ``DataError`` prefixed by ``where`` (a file, a file's line)."""
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+        raise DataError(f"{where}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+    except ValueError as e:  # an integer literal over Python's 4300-digit limit
+        raise DataError(f"{where}: unreadable JSON ({e})") from e
+    except RecursionError:
+        raise DataError(f"{where}: JSON nested too deeply") from None
 
 
 class _Where:
@@ -308,9 +323,7 @@ def _parse_qa(value: Any, where: _Where) -> QAItem:
 def _parse_bbox(value: Any, where: _Where) -> tuple[float, float, float, float] | None:
     if value is None:
         return None
-    numbers_ok = isinstance(value, list) and len(value) == 4
-    numbers_ok = numbers_ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-    if not numbers_ok or not all(math.isfinite(v) for v in value):
+    if not (isinstance(value, list) and len(value) == 4 and all(is_finite_number(v) for v in value)):
         raise where.error(f"'2d_bbox' must be 4 finite numbers [x1, y1, x2, y2], got {value!r}")
     return (float(value[0]), float(value[1]), float(value[2]), float(value[3]))
 
@@ -461,9 +474,21 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+def json_text(value: Any, indent: int | None) -> str:
+    """JSON with non-ASCII kept as UTF-8, except for text holding a lone surrogate (which a file's
+    "\\ud800" escape reads as, and UTF-8 cannot encode): that is written all \\u-escaped, which reads
+    back to the same strings."""
+    text = json.dumps(value, indent=indent, ensure_ascii=False)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return json.dumps(value, indent=indent)
+    return text
+
+
 def dumps_drivelm(data: DriveLMFile) -> str:
     """The file text: ``indent=4`` like the released files; non-ASCII kept as UTF-8."""
-    return json.dumps(to_json(data), indent=4, ensure_ascii=False)
+    return json_text(to_json(data), indent=4)
 
 
 def save_drivelm(data: DriveLMFile, path: Path | str) -> None:

@@ -11,14 +11,13 @@ Files are a JSON list (``.json``) or one record per line (``.jsonl``).
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from model.data.drivelm import atomic_write_text, read_json_file, read_text_file
+from model.data.drivelm import atomic_write_text, json_text, parse_json_text, read_json_file, read_text_file
 from model.data.sample import DataError
 
 # The ten question categories of Ego3D-Bench. The BEVLM paper (appendix, Ego3D table) evaluates the
@@ -196,13 +195,12 @@ def load_ego3d(path: Path | str) -> list[Ego3DItem]:
     if path.suffix == ".jsonl":
         text = read_text_file(path)
         records = []
-        for line_number, line in enumerate(text.splitlines(), start=1):
+        # JSON lines end at "\n" only: str.splitlines would also cut at U+2028, U+0085, \x1c.., which
+        # json_text leaves raw inside strings.
+        for line_number, line in enumerate(text.split("\n"), start=1):
             if not line.strip():
                 continue
-            try:
-                records.append((f"line {line_number}", json.loads(line)))
-            except json.JSONDecodeError as e:
-                raise DataError(f"{path}: line {line_number}: malformed JSON: {e.msg}") from e
+            records.append((f"line {line_number}", parse_json_text(line, f"{path}: line {line_number}")))
     else:
         document = read_json_file(path)
         if not isinstance(document, list):
@@ -229,7 +227,7 @@ def save_ego3d(items: list[Ego3DItem], path: Path | str) -> None:
             raise DataError(f"{path}: item {i}: {e}") from None
     records = [item_to_json(item) for item in items]
     if path.suffix == ".jsonl":
-        text = "".join(json.dumps(record, ensure_ascii=False) + "\n" for record in records)
+        text = "".join(json_text(record, indent=None) + "\n" for record in records)
     else:
-        text = json.dumps(records, indent=2, ensure_ascii=False) + "\n"
+        text = json_text(records, indent=2) + "\n"
     atomic_write_text(path, text)

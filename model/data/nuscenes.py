@@ -28,7 +28,7 @@ from model.data.geometry import (
     transform_points,
     yaw_to_quat,
 )
-from model.data.sample import CAMERA_NAMES, Box3D, CameraView, DataError, Sample
+from model.data.sample import CAMERA_NAMES, Box3D, CameraView, DataError, Sample, is_finite_number
 
 TABLE_NAMES: tuple[str, ...] = (
     "attribute",
@@ -167,8 +167,19 @@ def _check_str(v: object) -> str | None:
     return None if isinstance(v, str) else f"must be a string, got {v!r}"
 
 
+# Integers go into numpy arrays and microsecond arithmetic downstream, so they must fit int64.
+_INT64_MAX = 2**63 - 1
+
+
 def _check_int(v: object) -> str | None:
-    return None if isinstance(v, int) and not isinstance(v, bool) else f"must be an integer, got {v!r}"
+    if not (isinstance(v, int) and not isinstance(v, bool)):
+        return f"must be an integer, got {v!r}"
+    return None if -_INT64_MAX <= v <= _INT64_MAX else f"is out of the int64 range: {v!r}"
+
+
+def _check_count(v: object) -> str | None:
+    problem = _check_int(v)
+    return problem if problem is not None or v >= 0 else f"must be >= 0, got {v!r}"
 
 
 def _check_bool(v: object) -> str | None:
@@ -184,11 +195,30 @@ def _check_numbers(n: int) -> _Check:
     def check(v: object) -> str | None:
         if not (isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)):
             return f"must be a list of {n} numbers, got {v!r}"
-        if not all(math.isfinite(x) for x in v):
+        if not all(is_finite_number(x) for x in v):
             return f"has NaN or inf: {v!r}"
         return None
 
     return check
+
+
+# Far beyond any map (nuScenes' global frame spans a few km, UTM northings 1e7 m), and far enough from
+# float overflow that transforming and differencing positions stays finite.
+MAX_COORDINATE_M = 1e9
+
+
+def _check_position(v: object) -> str | None:
+    problem = _check_numbers(3)(v)
+    if problem is None and max(abs(x) for x in v) > MAX_COORDINATE_M:
+        return f"has a coordinate beyond {MAX_COORDINATE_M:g} m: {v!r}"
+    return problem
+
+
+def _check_size(v: object) -> str | None:
+    problem = _check_numbers(3)(v)
+    if problem is None and not all(0 < x <= MAX_COORDINATE_M for x in v):
+        return f"must be 3 sizes in (0, {MAX_COORDINATE_M:g}] m, got {v!r}"
+    return problem
 
 
 def _check_intrinsic(v: object) -> str | None:
@@ -197,19 +227,42 @@ def _check_intrinsic(v: object) -> str | None:
     rows_ok = isinstance(v, list) and len(v) == 3 and all(isinstance(r, list) and len(r) == 3 for r in v)
     if not rows_ok or not all(_is_number(x) for r in v for x in r):
         return f"must be [] or a 3x3 list of numbers, got {v!r}"
-    if not all(math.isfinite(x) for r in v for x in r):
+    if not all(is_finite_number(x) for r in v for x in r):
         return f"has NaN or inf: {v!r}"
+    # Projection divides by z and scales by fx, fy: anything else is not a pinhole camera.
+    (fx, _, _), (below_fx, fy, _), bottom_row = v
+    if below_fx != 0 or bottom_row != [0, 0, 1] or not (fx > 0 and fy > 0):
+        return f"must be a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {v!r}"
     return None
 
 
-_VEC3 = _check_numbers(3)
+# Quaternions are normalised before use; a norm far from 1 means a wrong value in the field (and a
+# huge one would overflow when normalising).
+_QUAT_NORM_TOLERANCE = 1e-3
 
 
 def _check_quat(v: object) -> str | None:
     problem = _check_numbers(4)(v)
-    if problem is None and math.hypot(*v) < 1e-12:
+    if problem is not None:
+        return problem
+    norm = math.hypot(*v)
+    if norm < 1e-12:
         return f"is a zero quaternion: {v!r}"
-    return problem
+    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
+        return f"is not a unit quaternion (norm {norm:.6g}): {v!r}"
+    return None
+
+
+def _check_sensor_file(v: object) -> str | None:
+    """A sensor file's path relative to the dataroot, spelled plainly (as nuScenes does,
+    ``samples/CAM_FRONT/x.jpg``): no absolute path or ".." that could leave the dataroot, and no empty or
+    "." part that could name a folder instead of a file."""
+    if not isinstance(v, str):
+        return f"must be a string, got {v!r}"
+    parts = v.replace("\\", "/").split("/")  # "\\" too: the file may come from Windows
+    if "\x00" in v or any(part in ("", ".", "..") for part in parts):
+        return f"must be a path relative to the dataroot like samples/CAM_FRONT/x.jpg, got {v!r}"
+    return None
 
 
 _SCHEMA: dict[str, dict[str, _Check]] = {
@@ -217,16 +270,21 @@ _SCHEMA: dict[str, dict[str, _Check]] = {
     "calibrated_sensor": {
         "token": _check_str,
         "sensor_token": _check_str,
-        "translation": _VEC3,
+        "translation": _check_position,
         "rotation": _check_quat,
         "camera_intrinsic": _check_intrinsic,
     },
     "category": {"token": _check_str, "name": _check_str, "description": _check_str},
-    "ego_pose": {"token": _check_str, "timestamp": _check_int, "rotation": _check_quat, "translation": _VEC3},
+    "ego_pose": {
+        "token": _check_str,
+        "timestamp": _check_int,
+        "rotation": _check_quat,
+        "translation": _check_position,
+    },
     "instance": {
         "token": _check_str,
         "category_token": _check_str,
-        "nbr_annotations": _check_int,
+        "nbr_annotations": _check_count,
         "first_annotation_token": _check_str,
         "last_annotation_token": _check_str,
     },
@@ -256,13 +314,13 @@ _SCHEMA: dict[str, dict[str, _Check]] = {
         "instance_token": _check_str,
         "visibility_token": _check_str,
         "attribute_tokens": _check_str_list,
-        "translation": _VEC3,
-        "size": _VEC3,
+        "translation": _check_position,
+        "size": _check_size,
         "rotation": _check_quat,
         "prev": _check_str,
         "next": _check_str,
-        "num_lidar_pts": _check_int,
-        "num_radar_pts": _check_int,
+        "num_lidar_pts": _check_count,
+        "num_radar_pts": _check_count,
     },
     "sample_data": {
         "token": _check_str,
@@ -272,16 +330,16 @@ _SCHEMA: dict[str, dict[str, _Check]] = {
         "timestamp": _check_int,
         "fileformat": _check_str,
         "is_key_frame": _check_bool,
-        "height": _check_int,
-        "width": _check_int,
-        "filename": _check_str,
+        "height": _check_count,
+        "width": _check_count,
+        "filename": _check_sensor_file,
         "prev": _check_str,
         "next": _check_str,
     },
     "scene": {
         "token": _check_str,
         "log_token": _check_str,
-        "nbr_samples": _check_int,
+        "nbr_samples": _check_count,
         "first_sample_token": _check_str,
         "last_sample_token": _check_str,
         "name": _check_str,
@@ -384,6 +442,12 @@ class NuScenes:
             raise DataError(f"{path}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from e
         except UnicodeDecodeError as e:
             raise DataError(f"{path}: not UTF-8 text ({e})") from e
+        except ValueError as e:  # an integer literal over Python's 4300-digit limit
+            raise DataError(f"{path}: unreadable JSON ({e})") from e
+        except RecursionError:
+            raise DataError(f"{path}: JSON nested too deeply") from None
+        except OSError as e:
+            raise DataError(f"{path}: cannot read ({e.strerror or e})") from e
         if not isinstance(rows, list):
             raise DataError(f"{path}: must hold a JSON list of records, got {type(rows).__name__}")
         schema = _SCHEMA[name]
@@ -518,6 +582,14 @@ class NuScenes:
             if sd["width"] <= 0 or sd["height"] <= 0:
                 raise DataError(
                     f"{self._path('sample_data')}: record {sd['token']!r} of {name} has no image size"
+                )
+            # A principal point outside the image means the intrinsics belong to another image size.
+            cx, cy = intrinsic[0][2], intrinsic[1][2]
+            if not (0 <= cx <= sd["width"] and 0 <= cy <= sd["height"]):
+                raise DataError(
+                    f"{self._path('sample_data')}: record {sd['token']!r} of {name}: image size "
+                    f"{sd['width']}x{sd['height']} does not fit the principal point ({cx:g}, {cy:g}) of "
+                    f"calibrated_sensor {sd['calibrated_sensor_token']!r}"
                 )
             cameras[name] = CameraView(
                 name=name,

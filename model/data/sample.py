@@ -6,6 +6,7 @@ Images and LIDAR points load lazily, with errors that name the file.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,6 +62,17 @@ CATEGORY_TO_DETECTION: dict[str, str] = {
 
 class DataError(ValueError):
     """Bad input data. The message names the file and, where there is one, the record."""
+
+
+def is_finite_number(value: object) -> bool:
+    """A JSON number (not a bool) that is finite as a float. JSON integers are unbounded, and one beyond
+    float range is not finite (``math.isfinite`` would raise OverflowError on it)."""
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def load_rgb(path: Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
@@ -158,11 +170,16 @@ class Sample:
             return None
         if not self.lidar_path.is_file():
             raise DataError(f"{self.lidar_path}: LIDAR file is missing")
-        raw = np.fromfile(self.lidar_path, dtype=np.float32)
-        if raw.size % 5:
-            raise DataError(f"{self.lidar_path}: size is not a multiple of 5 float32 (x, y, z, i, ring)")
-        points = raw.reshape(-1, 5)
+        raw = self.lidar_path.read_bytes()
+        # By bytes: np.fromfile would drop a partial float32 at the end of a truncated file unnoticed.
+        if len(raw) % 20:
+            raise DataError(
+                f"{self.lidar_path}: size is not a multiple of 20 bytes (5 float32: x, y, z, intensity, ring)"
+            )
+        points = np.frombuffer(raw, dtype="<f4").reshape(-1, 5)  # (N, 5)
         if self.T_ego_from_lidar is None:
             return points[:, :4].copy()
-        xyz = points[:, :3].astype(np.float64) @ self.T_ego_from_lidar[:3, :3].T + self.T_ego_from_lidar[:3, 3]
+        xyz = (
+            points[:, :3].astype(np.float64) @ self.T_ego_from_lidar[:3, :3].T + self.T_ego_from_lidar[:3, 3]
+        )
         return np.concatenate([xyz, points[:, 3:4]], axis=1).astype(np.float32)

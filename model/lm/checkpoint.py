@@ -2,10 +2,10 @@
 
 Only the modules the caller names are stored (encoder, heads, downsampler, projector, BEV marker
 rows), under keys ``"<module>.<state-dict key>"``. The frozen LLM is referenced by name and content
-hash, never stored. Loading is strict: every key and shape must match, and the error lists what is
-missing, unexpected or mis-shaped. Only safetensors is read (no pickle anywhere); the directory is
-written to a temporary sibling and renamed into place, and config.json records the sha256 of the
-weights file so a torn or swapped pair is caught.
+hash, never stored. Loading is strict: every key, shape and dtype must match and every value be finite,
+and the error lists what is missing, unexpected, mis-shaped, of another dtype or NaN/inf. Only
+safetensors is read (no pickle anywhere); the directory is written to a temporary sibling and renamed
+into place, and config.json records the sha256 of the weights file so a torn or swapped pair is caught.
 """
 
 from __future__ import annotations
@@ -130,19 +130,32 @@ def read_checkpoint_info(path: Path) -> CheckpointInfo:
     directory = _checkpoint_dir(Path(path))
     config_path = directory / CONFIG_FILE
     try:
-        meta = json.loads(config_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        meta = json.loads(config_path.read_text(encoding="utf-8"))
+    # ValueError: bad JSON, bytes that are not UTF-8, or an integer over Python's 4300-digit limit.
+    except (OSError, ValueError, RecursionError) as e:
         raise CheckpointError(f"{config_path}: cannot read checkpoint config ({e})") from e
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{config_path}: not a {FORMAT} config")
-    if meta.get("version") != VERSION:
-        raise CheckpointError(f"{config_path}: version {meta.get('version')!r}, this code reads {VERSION}")
-    llm = meta.get("llm")
-    if not isinstance(meta.get("modules"), list) or not isinstance(meta.get("weights_sha256"), str):
+    version = meta.get("version")
+    if type(version) is not int or version != VERSION:
+        raise CheckpointError(f"{config_path}: version {version!r}, this code reads {VERSION}")
+    modules = meta.get("modules")
+    if not isinstance(modules, list) or not isinstance(meta.get("weights_sha256"), str):
         raise CheckpointError(f"{config_path}: 'modules' or 'weights_sha256' is missing")
+    # The names save_checkpoint accepts; they key the weights and appear in sorted() error messages.
+    names_ok = all(isinstance(m, str) and m and "." not in m for m in modules)
+    if not names_ok or len(set(modules)) != len(modules):
+        raise CheckpointError(f"{config_path}: 'modules' must be distinct names without '.', got {modules!r}")
+    llm = meta.get("llm")
+    if llm is not None and not (
+        isinstance(llm, dict)
+        and isinstance(llm.get("name"), str)
+        and isinstance(llm.get("content_hash"), str)
+    ):
+        raise CheckpointError(f"{config_path}: 'llm' must be null or {{'name': str, 'content_hash': str}}")
     return CheckpointInfo(
         path=directory,
-        modules=tuple(meta["modules"]),
+        modules=tuple(modules),
         config=meta.get("config"),
         llm=None if llm is None else LlmRef(llm["name"], llm["content_hash"]),
         weights_sha256=meta["weights_sha256"],
@@ -163,15 +176,21 @@ def _checkpoint_dir(path: Path) -> Path:
 
 
 def load_checkpoint(
-    path: Path, modules: Mapping[str, nn.Module], llm: LoadedLlm | None = None
+    path: Path, modules: Mapping[str, nn.Module], llm: LoadedLlm | None = None, subset: bool = False
 ) -> CheckpointInfo:
     """Load a checkpoint into ``modules`` strictly. With ``llm``, its name and content hash must match
-    the LLM the checkpoint was trained with. Raises :class:`CheckpointError` before touching any module."""
+    the LLM the checkpoint was trained with. With ``subset``, ``modules`` may name only some of the
+    checkpoint's modules (e.g. encoder + planner without the LLM-shaped projector); each named one
+    still loads strictly. Raises :class:`CheckpointError` before touching any module."""
     info = read_checkpoint_info(path)
     weights_path = info.path / WEIGHTS_FILE
     if not weights_path.is_file():
         raise CheckpointError(f"{info.path}: {WEIGHTS_FILE} is missing")
-    if file_sha256(weights_path) != info.weights_sha256:
+    try:
+        weights_sha256 = file_sha256(weights_path)
+    except OSError as e:
+        raise CheckpointError(f"{weights_path}: cannot read ({e.strerror or e})") from e
+    if weights_sha256 != info.weights_sha256:
         raise CheckpointError(f"{weights_path}: contents do not match the sha256 in {CONFIG_FILE}")
     if llm is not None:
         if info.llm is None:
@@ -181,29 +200,50 @@ def load_checkpoint(
                 f"{info.path}: trained with LLM {info.llm.name} (hash {info.llm.content_hash[:12]}), "
                 f"but {llm.name} (hash {llm.content_hash[:12]}) is loaded"
             )
-    if set(info.modules) != set(modules):
+    fits = set(modules) <= set(info.modules) if subset else set(modules) == set(info.modules)
+    if not fits:
         raise CheckpointError(
             f"{info.path}: holds modules {sorted(info.modules)}, the caller gave {sorted(modules)}"
         )
     try:
         tensors = load_file(weights_path)
-    except SafetensorError as e:
+    except (SafetensorError, OSError) as e:
         raise CheckpointError(f"{weights_path}: not a valid safetensors file ({e})") from e
 
+    if subset:
+        tensors = {k: v for k, v in tensors.items() if k.split(".", 1)[0] in modules}
     expected = {f"{name}.{k}": v for name, m in modules.items() for k, v in m.state_dict().items()}
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
+    common = set(expected) & set(tensors)
     mismatched = sorted(
         f"{k}: checkpoint {tuple(tensors[k].shape)} vs model {tuple(expected[k].shape)}"
-        for k in set(expected) & set(tensors)
+        for k in common
         if tensors[k].shape != expected[k].shape
     )
-    if missing or unexpected or mismatched:
+    # load_state_dict would cast silently: complex -> real drops a part, float8 or int weights are not
+    # what was trained.
+    wrong_dtype = sorted(
+        f"{k}: checkpoint {tensors[k].dtype} vs model {expected[k].dtype}"
+        for k in common
+        if tensors[k].dtype != expected[k].dtype
+    )
+    # Weights from a diverged run: every answer would come out as NaN.
+    non_finite = sorted(
+        k
+        for k in common
+        if tensors[k].dtype == expected[k].dtype
+        and tensors[k].is_floating_point()
+        and not bool(torch.isfinite(tensors[k]).all())
+    )
+    if missing or unexpected or mismatched or wrong_dtype or non_finite:
         parts = [f"{info.path}: checkpoint does not fit the model"]
         for label, items in (
             ("missing", missing),
             ("unexpected", unexpected),
             ("shape mismatch", mismatched),
+            ("dtype mismatch", wrong_dtype),
+            ("non-finite values", non_finite),
         ):
             if items:
                 shown = ", ".join(items[:_LIST_LIMIT]) + (
