@@ -158,6 +158,8 @@ def _from_checkpoint(name: str, directory: Path, llm: LoadedLlm) -> ViewerModel:
         for extra in set(info.modules) - set(modules):
             modules[extra] = _head(extra, config, info.config, directory)
         load_checkpoint(directory, modules, llm)
+    except ModelLoadError:
+        raise  # already names the checkpoint
     except (CheckpointError, ConfigError) as e:
         raise ModelLoadError(f"--{name} {directory}: {e}") from e
     except (OSError, ValueError, TypeError, KeyError, RuntimeError) as e:

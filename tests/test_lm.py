@@ -509,3 +509,14 @@ def test_smollm2_answers_with_bev_prefix_and_cache_equivalence():
     assert "Paris" in cached.text
     assert cached.attention.shape == (len(cached.token_ids), 30, 9, 10, 10)
     torch.testing.assert_close(cached.attention, fresh.attention, atol=1e-4, rtol=1e-3)
+
+
+def test_hf_directory_with_pickled_weights_is_refused_unread(llm, tmp_path):
+    """``*.bin`` weights are pickles: a directory holding only those is refused before anything loads."""
+    model_dir = tmp_path / "pickled-hf"
+    llm.model.save_pretrained(model_dir)
+    build_tiny_tokenizer().save_pretrained(model_dir)
+    # Where a pickled checkpoint would sit; its bytes never matter because it is not opened.
+    (model_dir / "model.safetensors").rename(model_dir / "pytorch_model.bin")
+    with pytest.raises(FileNotFoundError, match=r"no \*\.safetensors weight files .*refused"):
+        load_llm(HfDirSpec(model_dir, cache_dir=tmp_path / "cache"))

@@ -93,6 +93,9 @@ def test_config_overrides_apply_on_the_preset_and_round_trip(tmp_path):
         ({"model": {"projector": {"downsample": "median"}}}, "'median' is not one of"),
         ({"distill": {"categories": ["driving"]}}, "distill.categories must be a non-empty subset"),
         ({"detect": {"loop": {"global_batch": 3, "micro_batch": 2}}}, "must be a positive multiple"),
+        # A size that would allocate gigabytes while building the model is refused before building.
+        ({"model": {"encoder": {"num_layers": 100000}}}, "model.encoder.num_layers = 100000 is outside"),
+        ({"model": {"projector": {"token_grid": [10, 0]}}}, "model.projector.token_grid[1] = 0 is outside"),
     ],
 )
 def test_config_errors_name_the_file_and_key(tmp_path, data, message):

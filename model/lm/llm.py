@@ -199,11 +199,15 @@ def _load_hf_dir(spec: HfDirSpec) -> LoadedLlm:
     path = spec.path.expanduser().resolve()
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path}: no config.json; expected a Hugging Face model directory")
-    weight_files = sorted(p for p in path.iterdir() if p.suffix in (".safetensors", ".bin") and p.is_file())
+    # Only safetensors: *.bin weights are pickles, and loading one would run whatever it holds.
+    weight_files = sorted(p for p in path.iterdir() if p.suffix == ".safetensors" and p.is_file())
     if not weight_files:
-        raise FileNotFoundError(f"{path}: no *.safetensors or *.bin weight files")
+        raise FileNotFoundError(
+            f"{path}: no *.safetensors weight files (pickled *.bin weights are refused; convert them "
+            "with transformers' save_pretrained(..., safe_serialization=True))"
+        )
     model = AutoModelForCausalLM.from_pretrained(
-        path, local_files_only=True, dtype=spec.dtype, attn_implementation="sdpa"
+        path, local_files_only=True, dtype=spec.dtype, attn_implementation="sdpa", use_safetensors=True
     )
     tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
     digest = hashlib.sha256()

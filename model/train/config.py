@@ -179,6 +179,37 @@ class PlanConfig:
     cache_bev: bool = True
 
 
+# Generous bounds on sizes a config may ask for (the paper's model: 200x200 grid, 256 channels, 6 layers,
+# 928x1600 images). A checkpoint's config.json is input: without bounds, a typo such as rows = 2e6 would
+# make building the model allocate memory until the machine stalls, before any shape check could run.
+MAX_GRID_CELLS = 512
+MAX_CHANNELS = 2048
+MAX_LAYERS = 32
+MAX_IMAGE_SIDE = 4096
+
+
+def _check_model_sizes(model: ModelConfig) -> None:
+    enc = model.encoder
+    sizes = {
+        "model.encoder.grid.rows": (enc.grid.rows, MAX_GRID_CELLS),
+        "model.encoder.grid.cols": (enc.grid.cols, MAX_GRID_CELLS),
+        "model.encoder.embed_dim": (enc.embed_dim, MAX_CHANNELS),
+        "model.encoder.ffn_dim": (enc.ffn_dim, 4 * MAX_CHANNELS),
+        "model.encoder.num_layers": (enc.num_layers, MAX_LAYERS),
+        "model.encoder.image_hw[0]": (enc.image_hw[0], MAX_IMAGE_SIDE),
+        "model.encoder.image_hw[1]": (enc.image_hw[1], MAX_IMAGE_SIDE),
+        "model.projector.token_grid[0]": (model.projector.token_grid[0], MAX_GRID_CELLS),
+        "model.projector.token_grid[1]": (model.projector.token_grid[1], MAX_GRID_CELLS),
+        **{
+            f"model.encoder.backbone.stage_channels[{i}]": (c, MAX_CHANNELS)
+            for i, c in enumerate(enc.backbone.stage_channels)
+        },
+    }
+    for key, (value, bound) in sizes.items():
+        if not 1 <= value <= bound:
+            raise ConfigError(f"{key} = {value} is outside [1, {bound}]")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     encoder: BevEncoderConfig = BevEncoderConfig()
@@ -206,6 +237,7 @@ class ModelConfig:
                 "model.detection.grid and in_channels must equal model.encoder.grid and embed_dim "
                 f"(got grid {det.grid} vs {enc.grid}, channels {det.in_channels} vs {enc.embed_dim})"
             )
+        _check_model_sizes(self)
         grid = self.image_token_grid
         if self.tokens is TokenSource.IMAGE and grid is not None:
             h, w = self.image_feature_hw
