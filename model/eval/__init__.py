@@ -1,4 +1,4 @@
-"""Evaluation: the paper's metrics, baselines and tables as pure functions (no training or I/O loops).
+"""Evaluation: the paper's metrics, baselines and tables as pure functions, and the run that fills them.
 
 - ``metrics``: yes/no parsing, binary scores (accuracy, precision, recall, F1), per-class reports;
 - ``existence``: existence questions parsed back to (class, status, view) and the paper's ±51.2 m filter;
@@ -7,5 +7,9 @@
 - ``ego3d_eval``: Ego3D MCQ accuracy per category and numeric distance L1;
 - ``planning``: open-loop L2 (both conventions), collision rate, NeuroNCAP score and its aggregation;
 - ``baselines``: majority class, region-masked linear probe, detection rule;
-- ``tables``: markdown tables in the paper's layouts, next to the paper's numbers.
+- ``tables``: markdown tables in the paper's layouts, next to the paper's numbers;
+- ``qa_eval``: the questions each QA section asks, one answering pass per model (BEV prefix cache),
+  the baselines fitted on the train split;
+- ``run`` (``python -m model.eval``): the whole evaluation, one function per table section, written
+  atomically to a results folder with ``plots`` (matplotlib PNGs).
 """

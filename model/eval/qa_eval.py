@@ -1,0 +1,437 @@
+"""The QA side of the evaluation: which questions are asked, one answering pass per model, and the
+existence baselines fitted on the training split.
+
+One pass per model (``answer_queries``): the sections (existence, open-ended, DriveLM's test file,
+Ego3D) first list their questions as :class:`Query` records; the pass groups them by sample, encodes
+each sample once (``BevStore``, shared by models whose encoders are bit-identical), runs
+``BevLM.prefill`` once per sample and answers every question of that sample from the cached prefix.
+The same query asked by two sections is answered once.
+
+Existence answers are generated (greedy, a few new tokens) and parsed by their first word
+(``metrics.parse_yes_no``), as the paper does: scoring "Yes."/"No." with ``BevLM.score_answer`` would
+rerun the whole prompt without the prefix cache per question, so it is not cheaper here.
+
+Selections are seeded and stratified (``stratified_sample``): the same questions for every model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import random
+import time
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TypeVar
+
+import torch
+from torch import Tensor
+
+from app.models import ViewerModel
+from model.bev.detection import DetectedBox, DetectionConfig, DetectionHead, decode
+from model.bev.inputs import ego_motion, samples_to_batch
+from model.data.drivelm import DriveLMFile, KeyFrame, SceneQA, iter_qa
+from model.data.ego3d import Ego3DItem
+from model.data.geometry import BevGrid, ViewSectors
+from model.data.sample import Sample
+from model.data.world.questions import view_sectors
+from model.eval.baselines import (
+    MajorityClass,
+    ProbeConfig,
+    RegionProbe,
+    detection_rule,
+    fit_detection_threshold,
+    pool_view_features,
+    probe_predict,
+    question_features,
+    train_region_probe,
+)
+from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
+from model.eval.existence import ExistenceQuestion, parse_existence_question
+from model.eval.language import challenge_test_file
+from model.eval.metrics import parse_yes_no
+from model.lm.checkpoint import load_checkpoint
+from model.train.data import TrainSplit
+
+T = TypeVar("T")
+
+# ---------------------------------------------------------------------------------------------
+# Selection
+
+
+def stratified_sample(items: Sequence[T], key: Callable[[T], Hashable], cap: int, seed: str) -> list[T]:
+    """At most ``cap`` items, taken round-robin over the groups of ``key`` (groups and their members
+    shuffled by ``seed``), returned in their original order. All items when there are at most ``cap``."""
+    if cap < 0:
+        raise ValueError(f"cap must be >= 0, got {cap}")
+    if len(items) <= cap:
+        return list(items)
+    groups: dict[Hashable, list[int]] = {}
+    for i, item in enumerate(items):
+        groups.setdefault(key(item), []).append(i)
+    for name, members in groups.items():
+        random.Random(f"{seed}/{name}").shuffle(members)
+    # The group order is shuffled too, so that a cap below the number of groups does not always
+    # favour the groups that come first in the file.
+    order = list(groups.values())
+    random.Random(f"{seed}/groups").shuffle(order)
+    chosen: list[int] = []
+    depth = 0
+    while len(chosen) < cap:
+        for members in order:
+            if depth < len(members) and len(chosen) < cap:
+                chosen.append(members[depth])
+        depth += 1
+    return [items[i] for i in sorted(chosen)]
+
+
+def select_existence(
+    questions: Sequence[ExistenceQuestion], allowed: frozenset[str], cap: int, seed: int
+) -> list[ExistenceQuestion]:
+    """The existence questions on ``allowed`` samples, at most ``cap``, stratified by (class, answer)."""
+    pool = [q for q in questions if q.sample_token in allowed]
+    return stratified_sample(pool, lambda q: (q.query.cls, q.answer), cap, f"{seed}/existence")
+
+
+@dataclass(frozen=True)
+class OpenQuestion:
+    """A DriveLM QA scored with the language metrics."""
+
+    eval_id: str
+    sample_token: str
+    category: str
+    question: str
+    answer: str
+
+
+def is_bare_yes_no(answer: str) -> bool:
+    """ "Yes." / "No." and nothing else: accuracy questions, not open-ended ones."""
+    return answer.strip().rstrip(".").strip().lower() in ("yes", "no")
+
+
+def select_open_ended(data: DriveLMFile, allowed: frozenset[str], cap: int, seed: int) -> list[OpenQuestion]:
+    """QA that are neither existence questions nor answered by a bare yes/no, on ``allowed`` samples;
+    at most ``cap``, stratified by DriveLM category."""
+    pool = [
+        OpenQuestion(r.eval_id, r.frame_token, r.category, r.item.question, r.item.answer)
+        for r in iter_qa(data)
+        if r.frame_token in allowed
+        and r.item.answer
+        and not is_bare_yes_no(r.item.answer)
+        and parse_existence_question(r.item.question) is None
+    ]
+    return stratified_sample(pool, lambda q: q.category, cap, f"{seed}/open")
+
+
+GPT_ONLY_TAG = 1
+
+
+def drivelm_test_subset(
+    data: DriveLMFile,
+    allowed: frozenset[str],
+    max_frames: int,
+    seed: int,
+    max_qa_per_frame: int | None = None,
+) -> DriveLMFile:
+    """DriveLM's challenge test file (``challenge_test_file``) of up to ``max_frames`` key frames
+    chosen among ``allowed`` (seeded), without the QA that only the GPT score reads (tag [1]): the
+    GPT score is not computed, and those QA change no other score. A frame's first QA is always kept,
+    since the official script's coordinate graph comes from it. ``max_qa_per_frame`` keeps only the
+    first QA of each frame (smoke runs)."""
+    frames = [(s, f) for s, scene in data.scenes.items() for f in scene.key_frames if f in allowed]
+    keep = set(random.Random(f"{seed}/drivelm").sample(frames, min(max_frames, len(frames))))
+    test = challenge_test_file(data)
+    scenes: dict[str, SceneQA] = {}
+    for scene_token, scene in test.scenes.items():
+        key_frames: dict[str, KeyFrame] = {}
+        for frame_token, frame in scene.key_frames.items():
+            if (scene_token, frame_token) not in keep:
+                continue
+            qa: dict[str, tuple] = {}
+            count = 0
+            for category, items in frame.qa.items():
+                kept = []
+                for item in items:
+                    wanted = count == 0 or item.extras.get("tag") != [GPT_ONLY_TAG]
+                    if wanted and (max_qa_per_frame is None or count < max_qa_per_frame):
+                        kept.append(item)
+                        count += 1
+                qa[category] = tuple(kept)
+            key_frames[frame_token] = KeyFrame(
+                key_object_infos={}, qa=qa, image_paths=dict(frame.image_paths), absent=frame.absent
+            )
+        if key_frames:
+            scenes[scene_token] = SceneQA(None, key_frames, absent=scene.absent)
+    return DriveLMFile(scenes)
+
+
+EGO3D_EVALUATED: tuple[str, ...] = (*MCQ_CATEGORIES, NUMERIC_CATEGORY)
+
+
+def select_ego3d(items: Sequence[Ego3DItem], allowed: frozenset[str], cap: int, seed: int) -> list[Ego3DItem]:
+    """The object-centric items (the paper's Table 3 categories) on ``allowed`` samples, at most
+    ``cap``, stratified by category."""
+    pool = [i for i in items if i.category in EGO3D_EVALUATED and i.sample_token in allowed]
+    return stratified_sample(pool, lambda i: i.category, cap, f"{seed}/ego3d")
+
+
+# ---------------------------------------------------------------------------------------------
+# BEV features, encoded once per (encoder, sample)
+
+
+def encoder_fingerprint(vm: ViewerModel) -> str:
+    """sha256 of the encoder's weights and input settings: two models with the same fingerprint
+    produce the same BEV for a sample, so it is encoded once for both."""
+    digest = hashlib.sha256()
+    # What encode() returns depends on the token kind too (BEV, or the backbone's image features).
+    kind = f"{type(vm.model.encoder).__name__}/{vm.image_hw}/{vm.uses_history}/{vm.has_bev_tokens}"
+    digest.update(kind.encode())
+    encoder = vm.model.encoder
+    if encoder is None:
+        raise ValueError(f"{vm.name}: the model has no encoder")
+    for name, tensor in sorted(encoder.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+class BevStore:
+    """Encoder outputs (1, C, H, W) per (encoder fingerprint, sample token) of one split.
+
+    With history (``ViewerModel.uses_history``) a sample's BEV takes the previous key frame's BEV,
+    computed from that frame's own images without history, as the temporal input (the training
+    stages' and the viewer's convention)."""
+
+    def __init__(self, split: TrainSplit) -> None:
+        self.split = split
+        self._bev: dict[tuple[str, str], Tensor] = {}
+        self._plain: dict[tuple[str, str], Tensor] = {}
+        self._fingerprints: dict[int, str] = {}
+        self.encode_s: dict[str, float] = {}  # fingerprint -> encoder seconds spent
+
+    def fingerprint(self, vm: ViewerModel) -> str:
+        key = id(vm.model)
+        if key not in self._fingerprints:
+            self._fingerprints[key] = encoder_fingerprint(vm)
+        return self._fingerprints[key]
+
+    @torch.no_grad()
+    def bev(self, vm: ViewerModel, token: str) -> Tensor:
+        fp = self.fingerprint(vm)
+        hit = self._bev.get((fp, token))
+        if hit is not None:
+            return hit
+        start = time.perf_counter()
+        sample = self.split.sample(token)
+        prev_token = self.split.item(token).prev_token
+        if vm.uses_history and prev_token is not None:
+            prev = self.split.sample(prev_token)
+            bev = vm.model.encode(
+                samples_to_batch([sample], vm.image_hw),
+                prev_bev=self._plain_bev(vm, fp, prev),
+                T_prev_ego_from_cur_ego=ego_motion(prev, sample),
+            )
+        else:
+            bev = self._plain_bev(vm, fp, sample)
+        self._bev[(fp, token)] = bev
+        self.encode_s[fp] = self.encode_s.get(fp, 0.0) + time.perf_counter() - start
+        return bev
+
+    def _plain_bev(self, vm: ViewerModel, fp: str, sample: Sample) -> Tensor:
+        hit = self._plain.get((fp, sample.token))
+        if hit is None:
+            hit = vm.model.encode(samples_to_batch([sample], vm.image_hw))
+            self._plain[(fp, sample.token)] = hit
+        return hit
+
+
+# ---------------------------------------------------------------------------------------------
+# One answering pass per model
+
+
+class Section(enum.Enum):
+    EXISTENCE = "existence"
+    OPEN_ENDED = "open_ended"
+    DRIVELM = "drivelm"
+    EGO3D = "ego3d"
+
+
+@dataclass(frozen=True)
+class Query:
+    sample_token: str
+    question: str
+    max_new_tokens: int
+
+
+@dataclass(frozen=True)
+class AnswerBook:
+    """One model's greedy answers to every query, with where the time went."""
+
+    texts: dict[Query, str]
+    answer_s: dict[Section, float]  # generation seconds per section (a shared query counts once)
+    prefill_s: float
+    encode_s: float  # encoder seconds this model's pass spent (0 when another model's BEV was reused)
+    samples: int
+
+    def answers(self, queries: Sequence[Query]) -> list[str]:
+        return [self.texts[q] for q in queries]
+
+
+def answer_queries(
+    vm: ViewerModel, store: BevStore, queries: Mapping[Section, Sequence[Query]]
+) -> AnswerBook:
+    """Answer every query: per sample one encode (via ``store``), one prefill, then its questions."""
+    by_sample: dict[str, list[tuple[Section, Query]]] = {}
+    seen: set[Query] = set()
+    for section, section_queries in queries.items():
+        for query in section_queries:
+            if query not in seen:
+                seen.add(query)
+                by_sample.setdefault(query.sample_token, []).append((section, query))
+    texts: dict[Query, str] = {}
+    answer_s = {section: 0.0 for section in queries}
+    prefill_s = encode_s = 0.0
+    with torch.no_grad():
+        for token, asked in by_sample.items():
+            start = time.perf_counter()
+            bev = store.bev(vm, token)
+            encoded = time.perf_counter()
+            prefix = vm.model.prefill(vm.model.tokens(bev))
+            prefilled = time.perf_counter()
+            encode_s += encoded - start
+            prefill_s += prefilled - encoded
+            for section, query in asked:
+                t0 = time.perf_counter()
+                reply = vm.model.answer(
+                    prefix, query.question, max_new_tokens=query.max_new_tokens, capture_attention=False
+                )
+                texts[query] = reply.text
+                answer_s[section] += time.perf_counter() - t0
+    return AnswerBook(texts, answer_s, prefill_s, encode_s, samples=len(by_sample))
+
+
+def existence_queries(questions: Sequence[ExistenceQuestion], max_new_tokens: int) -> list[Query]:
+    return [Query(q.sample_token, q.question, max_new_tokens) for q in questions]
+
+
+def open_queries(questions: Sequence[OpenQuestion], max_new_tokens: int) -> list[Query]:
+    return [Query(q.sample_token, q.question, max_new_tokens) for q in questions]
+
+
+def drivelm_queries(test: DriveLMFile, max_new_tokens: int) -> list[Query]:
+    """One query per QA of the test file, in ``iter_qa`` order."""
+    return [Query(r.frame_token, r.item.question, max_new_tokens) for r in iter_qa(test)]
+
+
+def ego3d_queries(items: Sequence[Ego3DItem], max_new_tokens: int) -> list[Query]:
+    """The question and its options on separate lines (``Ego3DItem.prompt``), about the item's sample."""
+    out = []
+    for item in items:
+        if item.sample_token is None:
+            raise ValueError(f"Ego3D item {item.question!r} names no sample_token, so it has no BEV")
+        out.append(Query(item.sample_token, item.prompt(), max_new_tokens))
+    return out
+
+
+def parsed_answers(texts: Sequence[str]) -> list[bool | None]:
+    return [parse_yes_no(t) for t in texts]
+
+
+# ---------------------------------------------------------------------------------------------
+# Existence baselines (appendix "Baselines Details"), fitted on the training split
+
+
+class Baseline(enum.Enum):
+    MAJORITY = "majority"
+    PROBE = "probe"
+    DETECTION = "detection"
+
+
+def load_detection_head(directory: Path, config: DetectionConfig) -> DetectionHead:
+    """The detection head stored in a checkpoint directory beside the modules ``load_models`` keeps
+    (``app.models`` builds it only to load strictly, then drops it). Loaded strictly."""
+    head = DetectionHead(config)
+    load_checkpoint(directory, {"detection": head}, subset=True)
+    return head.eval()
+
+
+@dataclass(frozen=True, eq=False)  # holds tensors and boxes: compare by identity
+class SampleFeatures:
+    views: Tensor  # (6, C) region-pooled BEV features in existence.VIEWS order
+    boxes: list[DetectedBox]
+    sectors: ViewSectors
+
+
+@torch.no_grad()
+def sample_features(bev: Tensor, sample: Sample, head: DetectionHead, grid: BevGrid) -> SampleFeatures:
+    """bev (1, C, H, W) on ``grid``'s extent -> what the probe and the detection rule read."""
+    sectors = view_sectors(sample)
+    views = pool_view_features(bev, sectors, grid)[0]  # (6, C)
+    boxes = decode(head(bev), head.config)[0]
+    return SampleFeatures(views, boxes, sectors)
+
+
+@dataclass(frozen=True, eq=False)  # holds a module: compare by identity
+class BaselineFit:
+    majority: MajorityClass
+    probe: RegionProbe
+    probe_config: ProbeConfig
+    detection_threshold: float  # chosen on the training questions (fit_detection_threshold)
+    train_questions: int
+    train_samples: int
+    train_accuracy: dict[Baseline, float] = field(default_factory=dict)
+
+
+def fit_baselines(
+    questions: Sequence[ExistenceQuestion],
+    features: Mapping[str, SampleFeatures],
+    probe_config: ProbeConfig,
+) -> BaselineFit:
+    """Majority class, probe and detection threshold from training questions and their samples'
+    features (sample token -> SampleFeatures)."""
+    if not questions:
+        raise ValueError("fitting the existence baselines needs training questions")
+    classes = [q.query.cls for q in questions]
+    answers = [q.answer for q in questions]
+    majority = MajorityClass.fit(classes, answers)
+    pooled = _question_pool(questions, features)
+    probe = train_region_probe(pooled, classes, answers, probe_config)
+    f = [features[q.sample_token] for q in questions]
+    threshold = fit_detection_threshold(
+        [q.query for q in questions], answers, [x.boxes for x in f], [x.sectors for x in f]
+    )
+    fit = BaselineFit(majority, probe, probe_config, threshold, len(questions), len(features))
+    accuracy = {
+        baseline: sum(g == a for g, a in zip(guesses, answers, strict=True)) / len(answers)
+        for baseline, guesses in predict_baselines(fit, questions, features).items()
+    }
+    return dataclasses.replace(fit, train_accuracy=accuracy)
+
+
+def _question_pool(questions: Sequence[ExistenceQuestion], features: Mapping[str, SampleFeatures]) -> Tensor:
+    views = torch.stack([features[q.sample_token].views for q in questions])  # (N, 6, C)
+    return question_features(views, [q.query.view for q in questions])  # (N, C)
+
+
+def predict_baselines(
+    fit: BaselineFit, questions: Sequence[ExistenceQuestion], features: Mapping[str, SampleFeatures]
+) -> dict[Baseline, list[bool]]:
+    """Each baseline's yes/no per question."""
+    if not questions:
+        return {b: [] for b in Baseline}
+    classes = [q.query.cls for q in questions]
+    return {
+        Baseline.MAJORITY: [fit.majority.predict(c) for c in classes],
+        Baseline.PROBE: probe_predict(fit.probe, _question_pool(questions, features), classes),
+        Baseline.DETECTION: [
+            detection_rule(
+                q.query,
+                features[q.sample_token].boxes,
+                features[q.sample_token].sectors,
+                fit.detection_threshold,
+            )
+            for q in questions
+        ],
+    }
