@@ -1438,10 +1438,11 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
     start = time.perf_counter()
     data = load_data(options)
     progress.timed("load data", time.perf_counter() - start)
-    # Planning first: it needs no LLM, and the QA models last in QA_MODELS (the downsampling
-    # ablations) are the last trainings of scripts/train_ablations.sh to finish.
-    open_loop = open_loop_section(options, entries, progress)
+    # Planning first, the long closed loop before the short open loop, and the QA models in QA_MODELS
+    # order: the last models of each (a VQA-subset planner, the downsampling ablations) are the last
+    # trainings of scripts/train_ablations.sh to finish, and each model is looked at when its turn comes.
     closed_loop = closed_loop_section(options, entries, progress)
+    open_loop = open_loop_section(options, entries, progress)
     qa = run_qa(options, data, entries, progress)
     existence = existence_section(qa, options.caps)
     language = language_section(qa, options.caps, progress)
