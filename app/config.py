@@ -36,10 +36,6 @@ class ServeConfig:
     llm: str = "smollm2"  # "smollm2", "tiny", or a local Hugging Face model directory
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
-    # Missing checkpoints at these paths are expected before training (issue 4) and give random
-    # weights with a warning; a missing path the user typed is an error.
-    baseline_given: bool = False
-    distilled_given: bool = False
     max_new_tokens: int = 32
     cache_entries: int = 8  # (model, sample) BEV-prefix entries kept in memory
     queue_size: int = 4  # pending model jobs before "busy"

@@ -136,7 +136,10 @@ def load_models(
             models[name] = _from_checkpoint(name, directory, llm)
             continue
         if name in required:
-            raise ModelLoadError(f"--{name} {directory}: no such checkpoint directory")
+            raise ModelLoadError(
+                f"--{name} {directory}: no such checkpoint directory (the shipped ones are in git: "
+                "`git checkout checkpoints/`; or train them with scripts/train_shipped.sh)"
+            )
         seed = _FALLBACK_SEEDS.get(name, len(models))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)

@@ -23,13 +23,11 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file
-from test_session import TinySplit, write_tiny_split
+from test_session import TinySplit, write_tiny_checkpoint, write_tiny_split
 
 import serve
-from app.models import build_bevlm, tiny_model_config
 from model.data.world.__main__ import main as generate_main
-from model.lm.checkpoint import save_checkpoint
-from model.lm.llm import SMOLLM2_PACKAGE, TinySpec, load_llm
+from model.lm.llm import SMOLLM2_PACKAGE
 from model.train.__main__ import main as train_main
 from model.train.loop import STATE_DIR
 
@@ -47,12 +45,7 @@ def split(tmp_path_factory) -> TinySplit:
 
 @pytest.fixture(scope="module")
 def good_checkpoint(tmp_path_factory) -> Path:
-    """A checkpoint the tiny LLM (what ``--llm tiny`` loads) can serve."""
-    llm = load_llm(TinySpec())
-    config = tiny_model_config()
-    model = build_bevlm(config, llm)
-    out = tmp_path_factory.mktemp("ckpt") / "good"
-    return save_checkpoint(out, model.trainable_modules(), config={"model": config}, llm=llm)
+    return write_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "good")
 
 
 def corrupt_copy(good: Path, where: Path, damage: Callable[[Path], None]) -> Path:
@@ -130,6 +123,13 @@ def test_missing_checkpoint_dir_refuses_to_start(split, good_checkpoint, tmp_pat
     argv = ["--dataroot", str(split.paths.dataroot), "--llm", "tiny",
             "--baseline", str(good_checkpoint), "--distilled", str(tmp_path / "typo")]  # fmt: skip
     assert_one_line(*run_serve(argv, capfd), "--distilled", "typo", "no such checkpoint directory")
+
+
+def test_missing_default_checkpoint_refuses_to_start(split, good_checkpoint, tmp_path, capfd, monkeypatch):
+    """Not only a typed path: a deleted shipped checkpoint is refused too (no random-weight viewer)."""
+    monkeypatch.setattr(serve, "DEFAULT_DISTILLED", tmp_path / "checkpoints" / "distilled")
+    argv = ["--dataroot", str(split.paths.dataroot), "--llm", "tiny", "--baseline", str(good_checkpoint)]
+    assert_one_line(*run_serve(argv, capfd), "--distilled", "no such checkpoint directory", "git checkout")
 
 
 def test_missing_llm_wheel_refuses_to_start(split, good_checkpoint, monkeypatch, capfd):

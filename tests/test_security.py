@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 from test_fuzz_question import REPORT_TAGS, Rendered, check_chat_markdown
-from test_session import YES_NO_Q, TinySplit, make_backend, write_tiny_split
+from test_session import YES_NO_Q, TinySplit, make_backend, write_tiny_checkpoint, write_tiny_split
 
 import serve
 from app.config import DEFAULT_HOST, ServeConfig, is_loopback, resolve_dataset
@@ -111,7 +111,7 @@ def _listening_addresses(port: int) -> list[str]:
 def test_the_server_listens_on_loopback_only(evil_split, tmp_path, capsys):
     config = ServeConfig(
         dataroot=evil_split.paths.dataroot, llm="tiny", port=0,
-        baseline=tmp_path / "no-baseline", distilled=tmp_path / "no-distilled",
+        baseline=write_tiny_checkpoint(tmp_path / "b"), distilled=write_tiny_checkpoint(tmp_path / "d"),
     )  # fmt: skip
     server, backend = serve.start(config)
     try:

@@ -58,6 +58,16 @@ class TinySplit:
     samples: list[list[str]]  # per scene, in time order
 
 
+def write_tiny_checkpoint(out: Path) -> Path:
+    """A seeded-random checkpoint the tiny LLM (what ``--llm tiny`` loads) can serve."""
+    llm = load_llm(TinySpec())
+    config = tiny_model_config()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = build_bevlm(config, llm)
+    return save_checkpoint(out, model.trainable_modules(), config={"model": config}, llm=llm)
+
+
 def write_tiny_split(root: Path, scenes: int = 2, samples_per_scene: int = 3) -> TinySplit:
     """A nuScenes-format split with textured 160x90 images, a few boxes per sample and a DriveLM file
     with a yes/no, a short and a long question per key frame."""
