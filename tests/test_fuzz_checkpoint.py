@@ -14,7 +14,6 @@ import copy
 import hashlib
 import io
 import json
-import os
 import pickle
 import re
 import shutil
@@ -29,6 +28,7 @@ import torch
 from hypothesis import currently_in_test_context, event, given, settings
 from hypothesis import strategies as st
 from safetensors.torch import load_file, save
+from test_fuzz_data import tree_digest
 from torch import nn
 
 from app.models import BASELINE, ModelLoadError, build_bevlm, load_models, tiny_model_config
@@ -50,18 +50,6 @@ MODULE_NAMES = ("encoder", "head")
 def fuzz_settings(max_examples: int) -> settings:
     """Reproducible in CI (derandomized, no example database written into the repository)."""
     return settings(max_examples=max_examples, deadline=None, derandomize=True, database=None)
-
-
-def tree_digest(root: Path) -> dict[str, str]:
-    """Path -> sha256 of each file (or "<dir>"): equal before and after loading proves nothing changed."""
-    digest = {}
-    for folder, dirs, files in os.walk(root):
-        for name in dirs:
-            digest[os.path.join(folder, name)] = "<dir>"
-        for name in files:
-            with open(os.path.join(folder, name), "rb") as f:
-                digest[os.path.join(folder, name)] = hashlib.file_digest(f, "sha256").hexdigest()
-    return digest
 
 
 def sha256(data: bytes) -> str:

@@ -5,17 +5,16 @@ user (and model) text as text; the dataroot is never written; the backend keeps 
 
 from __future__ import annotations
 
-import hashlib
 import html.parser
 import re
 import unicodedata
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from markdown_it import MarkdownIt
+from test_fuzz_data import tree_digest
 from test_session import YES_NO_Q, TinySplit, make_backend, write_tiny_split
 
 from app.chat import MAX_QUESTION_CHARS, Conversation, escape_markdown
@@ -104,15 +103,6 @@ def session(backend) -> Session:
     s.open_scene(backend.scene_names()[0])
     s.set_model_choice("distilled")
     return s
-
-
-def tree_digest(root: Path) -> dict[str, str]:
-    """Every file under ``root`` -> sha256 of its bytes (what "nothing on disk changed" compares)."""
-    return {
-        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(root.rglob("*"))
-        if p.is_file()
-    }
 
 
 def visible(text: str) -> str:
