@@ -96,15 +96,32 @@ def samples_to_batch(samples: list[Sample], image_hw: tuple[int, int]) -> Camera
                     f"T_ego_from_cam (4, 4), got {K.shape} and {T.shape}"
                 )
             rgb = cam.load_image()  # (height, width, 3) uint8; raises DataError naming the file
-            shrinking = out_w < cam.width or out_h < cam.height
-            # INTER_AREA averages the source pixels when shrinking (no aliasing); linear when enlarging.
-            interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-            resized = cv2.resize(rgb, (out_w, out_h), interpolation=interpolation)  # (H, W, 3)
-            images.append(normalize_image(resized))
-            scale = np.diag([out_w / cam.width, out_h / cam.height, 1.0])  # (3, 3)
-            Ks.append(scale @ K)
+            image, K_input = camera_input(rgb, K, (cam.height, cam.width), image_hw)
+            images.append(image)
+            Ks.append(K_input)
             Ts.append(T)
-    b, n = len(samples), len(CAMERA_NAMES)
+    return stack_cameras(images, Ks, Ts, image_hw)
+
+
+def camera_input(
+    rgb: np.ndarray, K: np.ndarray, calibrated_hw: tuple[int, int], image_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's (height, width, 3) uint8 image resized (cv2) and normalised to the network input
+    ``image_hw`` -> (3, H, W) float32, and its K (calibrated for ``calibrated_hw``) scaled to match."""
+    (height, width), (out_h, out_w) = calibrated_hw, image_hw
+    # INTER_AREA averages the source pixels when shrinking (no aliasing); linear when enlarging.
+    interpolation = cv2.INTER_AREA if out_w < width or out_h < height else cv2.INTER_LINEAR
+    resized = cv2.resize(rgb, (out_w, out_h), interpolation=interpolation)  # (H, W, 3)
+    scale = np.diag([out_w / width, out_h / height, 1.0])  # (3, 3)
+    return normalize_image(resized), scale @ K
+
+
+def stack_cameras(
+    images: list[np.ndarray], Ks: list[np.ndarray], Ts: list[np.ndarray], image_hw: tuple[int, int]
+) -> CameraBatch:
+    """Per-camera inputs in ``CAMERA_NAMES`` order, sample after sample, as one CameraBatch."""
+    n = len(CAMERA_NAMES)
+    b, (out_h, out_w) = len(images) // n, image_hw
     return CameraBatch(
         images=torch.from_numpy(np.stack(images)).view(b, n, 3, out_h, out_w),
         K=torch.from_numpy(np.stack(Ks)).float().view(b, n, 3, 3),

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.bev.inputs import CameraBatch, normalize_image
+from model.bev.inputs import CameraBatch, camera_input, stack_cameras
 from model.bev.planner import Command, PlannerConfig, driving_command, future_waypoints
 from model.data.geometry import invert_transform, make_transform, rot_z
 from model.data.rig import RigCamera, make_rig
@@ -279,25 +279,18 @@ def cameras_to_batch(
 ) -> CameraBatch:
     """One sample's rendered cameras as the encoder's input, the way ``samples_to_batch`` makes it from
     the logged JPEGs: JPEG round trip at the generator's quality, resize, normalise, K scaled."""
-    out_h, out_w = image_hw
-    tensors, Ks, Ts = [], [], []
+    images_input, Ks, Ts = [], [], []
     for name in CAMERA_NAMES:
         cam = rig[name]
         ok, jpeg = cv2.imencode(".jpg", images[name][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if not ok:
             raise RuntimeError(f"JPEG encoding of the rendered {name} failed")
         rgb = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[:, :, ::-1]  # (height, width, 3)
-        shrinking = out_w < cam.width or out_h < cam.height
-        interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-        tensors.append(normalize_image(cv2.resize(rgb, (out_w, out_h), interpolation=interpolation)))
-        Ks.append(np.diag([out_w / cam.width, out_h / cam.height, 1.0]) @ cam.K)
+        image, K = camera_input(rgb, cam.K, (cam.height, cam.width), image_hw)
+        images_input.append(image)
+        Ks.append(K)
         Ts.append(cam.T_ego_from_cam)
-    n = len(CAMERA_NAMES)
-    return CameraBatch(
-        images=torch.from_numpy(np.stack(tensors)).view(1, n, 3, out_h, out_w),
-        K=torch.from_numpy(np.stack(Ks)).float().view(1, n, 3, 3),
-        T_ego_from_cam=torch.from_numpy(np.stack(Ts)).float().view(1, n, 4, 4),
-    )
+    return stack_cameras(images_input, Ks, Ts, image_hw)
 
 
 class CheckpointDriver:
