@@ -604,8 +604,9 @@ def open_loop_section(
     out = OpenLoopSection({}, {}, {}, {}, {})
     for name in PLAN_MODELS:
         entry = entries[name]
-        if entry.missing:
-            out.missing[name] = entry.missing
+        problem = entry.missing  # read once: a checkpoint can finish between two looks
+        if problem is not None:
+            out.missing[name] = problem
             continue
         start = time.perf_counter()
         try:
@@ -647,8 +648,9 @@ def closed_loop_section(
     cap = caps.max_closed_loop_models
     for name in PLAN_MODELS:
         entry = entries[name]
-        if entry.missing:
-            out.missing[name] = entry.missing
+        problem = entry.missing  # read once: a checkpoint can finish between two looks
+        if problem is not None:
+            out.missing[name] = problem
             continue
         if cap is not None and len(out.runs) >= cap:
             out.missing[name] = f"not run: the closed loop is capped at {cap} model(s) (Caps)"
