@@ -45,6 +45,7 @@ from model.eval.planning import (
     summarize_over_seeds,
     summarize_runs,
 )
+from model.eval.run import unparsed_majority
 from model.eval.tables import (
     PAPER_TABLE1,
     Row,
@@ -522,6 +523,33 @@ def test_table1_prints_paper_rows_and_flags_a_disagreement():
     assert checked.paper_holds and checked.ours == (pytest.approx(100 / 3), 100.0) and checked.agrees is False
     assert claims["BEV tokens beat the linear probe (Avg.)"].ours is None  # no probe row: not checked
     assert "**disagrees**" in text and "not run here" in text
+
+
+def test_a_model_that_rarely_answers_yes_or_no_cannot_win_a_claim_by_default():
+    classes, truth = ["car"] * 4, [True, False, True, False]
+    bevlm = existence_report(classes, [True, False, False, True], truth)  # 2 of 4 right
+    silent = existence_report(classes, [None, None, None, True], truth)  # 3 of 4 unparsed, 0 right
+    assert unparsed_majority(bevlm) is None and unparsed_majority(None) is None
+    assert unparsed_majority(silent) == "3 of 4 answers were neither Yes nor No"
+    rows = [
+        Row("BEVLM (B tokens)", existence_values(bevlm), paper="InternVL3-1B, B_UniAD"),
+        Row(
+            "BEVLM (I tokens)",
+            existence_values(silent),
+            "InternVL3-1B, I_UniAD",
+            {},
+            unparsed_majority(silent),
+        ),
+    ]
+    (claim,) = check_claims("table2", rows)
+    assert claim.ours == (50.0, 0.0) and claim.ours_holds  # the numbers alone would say "reproduced"
+    assert claim.agrees is None and claim.unchecked == "3 of 4 answers were neither Yes nor No"
+    text = table2(rows)
+    assert "not checked: BEV tokens beat image tokens" in text and "3 of 4 answers were neither" in text
+    assert "| not judged: 3 of 4 answers were neither Yes nor No |" in text
+    # Half unparsed is still judged: the rule only removes rows that mostly did not answer.
+    half = existence_report(classes, [None, None, True, False], truth)
+    assert unparsed_majority(half) is None
 
 
 def test_other_tables_render_in_the_paper_layouts():

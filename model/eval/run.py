@@ -746,8 +746,18 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
     ):
         report = reports.get(name)
         values = existence_values(report) if report is not None else {}
-        rows.append(Row(_label(label, None if report is not None else _missing(qa, name)), values, paper))
+        label = _label(label, None if report is not None else _missing(qa, name))
+        rows.append(Row(label, values, paper, unchecked=unparsed_majority(report)))
     return rows
+
+
+def unparsed_majority(report: ExistenceReport | None) -> str | None:
+    """Why a BEVLM existence row cannot support a claim: when most of its answers are neither yes nor
+    no, its accuracy measures the answer's form, not what the model knows about the scene, and a
+    comparison against it would be won by default."""
+    if report is None or report.overall.invalid * 2 <= report.overall.n:
+        return None
+    return f"{report.overall.invalid} of {report.overall.n} answers were neither Yes nor No"
 
 
 def ego3d_rows(s: Sections) -> list[Row]:
@@ -765,7 +775,13 @@ def ego3d_rows(s: Sections) -> list[Row]:
             rows.append(Row(_label(label, reason), {}, paper))
             continue
         text = {"encoder": f"{facts.encoder_params / 1e6:.1f}M"}
-        rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text))
+        mcq = sum(scores.counts.get(c, 0) for c in scores.accuracy)
+        unchecked = (
+            f"{scores.mcq_invalid} of {mcq} multiple-choice answers named no option"
+            if scores.mcq_invalid * 2 > mcq
+            else None
+        )
+        rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text, unchecked))
     return rows
 
 
@@ -837,7 +853,9 @@ def downsampling_rows(s: Sections) -> list[Row]:
         if lang is not None:
             values.update(language_values(lang))
         reason = None if report is not None else _missing(s.qa, name)
-        rows.append(Row(_label(f"{llm}, {method}", reason), values, paper))
+        rows.append(
+            Row(_label(f"{llm}, {method}", reason), values, paper, unchecked=unparsed_majority(report))
+        )
     return rows
 
 
@@ -1157,6 +1175,8 @@ def claim_json(claim: CheckedClaim) -> dict:
         reasons["ours"] = "a value is undefined on this run's data"
     if claim.row is None:
         reasons["our_row"] = "no row of this run mirrors the paper row"
+    if claim.unchecked is not None:
+        out["not_checked_because"] = claim.unchecked
     if reasons:
         out["null_reasons"] = reasons
     return out
@@ -1326,16 +1346,18 @@ def readme(s: Sections, options: EvalOptions, meta: Mapping[str, Any], plot_name
         "its ordering or closeness, on the rows that mirror the paper's.",
         "",
         f"**{counts['reproduced']} reproduced, {counts['not reproduced']} not reproduced, "
-        f"{counts['not checked']} not checked** (a row not run, or a value undefined).",
+        f"{counts['not checked']} not checked** (a row not run, a value undefined, or a model whose "
+        "answers were mostly not in the asked form).",
         "",
         "| Claim | Table | Paper | This run | Verdict |",
         "|---|---|---|---|---|",
     ]
     for c in claims:
         ours = "not run" if c.ours is None else f"{_fmt(c.ours[0])} vs {_fmt(c.ours[1])}"
+        why = "" if c.unchecked is None else f" ({c.unchecked})"
         lines.append(
             f"| {c.claim.text} | {c.claim.table} | {_fmt(c.paper[0])} vs {_fmt(c.paper[1])} | {ours} | "
-            f"{verdict(c)} |"
+            f"{verdict(c)}{why} |"
         )
     not_run = [
         f"- {section}, {name}: {reason}"

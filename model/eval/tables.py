@@ -279,6 +279,9 @@ class Row:
     values: Values
     paper: str | None = None
     text: Mapping[str, str] = field(default_factory=dict)  # non-numeric cells, e.g. "Enc. Size"
+    # Why a claim on this row cannot be judged although it has numbers (e.g. a model that never
+    # answered in the expected form scores 0, which would "win" any comparison against it).
+    unchecked: str | None = None
 
 
 @dataclass(frozen=True)
@@ -287,6 +290,7 @@ class CheckedClaim:
     paper: tuple[float, float]
     ours: tuple[float, float] | None  # None when this run has no rows for both sides
     row: str | None  # the label of our row for ``claim.a``
+    unchecked: str | None = None  # why the claim is not judged although both rows have numbers
 
     @property
     def paper_holds(self) -> bool | None:
@@ -298,7 +302,7 @@ class CheckedClaim:
 
     @property
     def agrees(self) -> bool | None:
-        if self.ours_holds is None:
+        if self.unchecked is not None or self.ours_holds is None:
             return None
         return self.ours_holds == self.paper_holds
 
@@ -306,7 +310,8 @@ class CheckedClaim:
         paper = f"paper {_num(self.paper[0])} vs {_num(self.paper[1])}"
         ours = "not run here" if self.ours is None else f"here {_num(self.ours[0])} vs {_num(self.ours[1])}"
         verdict = {True: "agrees", False: "**disagrees**", None: "not checked"}[self.agrees]
-        return f"{verdict}: {self.claim.text} ({paper}; {ours})"
+        why = "" if self.unchecked is None else f"; {self.unchecked}"
+        return f"{verdict}: {self.claim.text} ({paper}; {ours}{why})"
 
 
 def check_claims(
@@ -327,7 +332,8 @@ def check_claims(
         ours = None
         if a is not None and b is not None and claim.metric in a.values and claim.metric in b.values:
             ours = (float(a.values[claim.metric]), float(b.values[claim.metric]))
-        out.append(CheckedClaim(claim, paper_values, ours, a.label if a is not None else None))
+        unchecked = "; ".join(r.unchecked for r in (a, b) if r is not None and r.unchecked) or None
+        out.append(CheckedClaim(claim, paper_values, ours, a.label if a is not None else None, unchecked))
     return out
 
 
@@ -389,7 +395,7 @@ def render_table(
     for row in rows:
         verdicts = [c for c in checked if c.row == row.label and c.agrees is not None]
         if not verdicts:
-            verdict = ""
+            verdict = "" if row.unchecked is None else f"not judged: {row.unchecked}"
         elif all(c.agrees for c in verdicts):
             verdict = "agrees"
         else:
