@@ -3,6 +3,7 @@ generated split), and the evaluation glue it is built from, by hand."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -14,6 +15,7 @@ from app.models import load_models, tiny_model_config
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, iter_qa, load_drivelm
 from model.eval.__main__ import main
 from model.eval.language import load_drivelm_predictions
+from model.eval.planning import SCENARIO_TYPES, ClosedLoopRun, summarize_over_seeds
 from model.eval.qa_eval import (
     BevStore,
     Query,
@@ -45,7 +47,7 @@ from model.eval.run import (
     vqa_rows,
     write_results,
 )
-from model.eval.tables import PAPER_CLAIMS
+from model.eval.tables import PAPER_CLAIMS, check_claims
 from model.lm.llm import TinySpec, load_llm
 from model.train.data import TrainSplit
 
@@ -97,7 +99,10 @@ def test_quick_writes_every_file(quick):
     for name in ("existence_per_class.png", "l2_vs_horizon.png", "neuroncap_per_type.png"):
         assert (out / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     readme = (out / "README.md").read_text()
-    assert "| Claim | Table | Paper | This run | Verdict |" in readme and "(tables.md)" in readme
+    assert (
+        "| Claim | Table | Paper | This run | Difference, 95 % CI | Verdict |" in readme
+        and "(tables.md)" in readme
+    )
     # No temporary or previous folder is left beside the results.
     assert sorted(p.name for p in out.parent.iterdir() if p.name.startswith(".")) == []
 
@@ -156,6 +161,16 @@ def test_quick_json_numbers_are_finite_or_explained(quick):
     assert "baseline" in document["closed_loop"]["models"]
     assert set(document["open_loop"]) == {"baseline", "distilled"}
     assert {c["text"] for c in document["claims"]} == {c.text for c in PAPER_CLAIMS}
+    claims = {c["text"]: c for c in document["claims"]}
+    # Paired intervals come from per-item values: existence questions, closed-loop runs, plans.
+    for text in (
+        "BEV tokens beat the majority class (Avg.)",
+        "The distilled encoder lowers the open-loop L2 (Avg.)",
+    ):
+        lo, hi = claims[text]["difference_ci95"]
+        ours = claims[text]["ours"]
+        assert lo <= ours[0] - ours[1] + 1e-9 and ours[0] - ours[1] <= hi + 1e-9, text
+    assert claims["Distillation lowers the mean impact speed"]["difference_ci95"] is None  # not a paired mean
 
 
 @pytest.mark.slow
@@ -320,7 +335,7 @@ def _empty_sections() -> Sections:
     qa = QaResult(selection, {}, {}, {}, None, {}, "SmolLM2-135M-Instruct")
     return Sections(
         qa=qa,
-        existence=ExistenceSection([], {}, {}),
+        existence=ExistenceSection([], {}, {}, {}),
         language=LanguageSection([], {}, {}, meteor=False),
         drivelm=DriveLMSection(DriveLMFile({}), {}, {}),
         ego3d=Ego3DSection([], {}, {}),
@@ -330,6 +345,31 @@ def _empty_sections() -> Sections:
         val_existence=None,  # type: ignore[arg-type]  # only the notes read it
         frames=0,
     )
+
+
+def test_closed_loop_claims_pair_runs_by_scenario_and_seed():
+    def runs(impact: float | None) -> list[ClosedLoopRun]:
+        return [
+            ClosedLoopRun(kind, f"{kind}-{v}", seed, impact if kind == "frontal" else None, 10.0)
+            for kind in SCENARIO_TYPES
+            for v in range(2)
+            for seed in range(3)
+        ]
+
+    by_model = {"baseline": runs(8.0), "distilled": runs(2.0)}  # distilled hits the frontal car slower
+    s = dataclasses.replace(
+        _empty_sections(),
+        closed_loop=ClosedLoopSection(
+            {name: summarize_over_seeds(r) for name, r in by_model.items()}, by_model, {}, {}
+        ),
+    )
+    checked = {c.claim.text: c for c in check_claims("table4", table4_rows(s))}
+    raises = checked["The distilled encoder raises the NeuroNCAP score"]
+    frontal = 4 * (1 - 2 / 10) - 4 * (1 - 8 / 10)  # score gain on each frontal run
+    assert raises.ours[0] - raises.ours[1] == pytest.approx(frontal / 3)  # one type of three
+    lo, hi = raises.difference_ci
+    assert 0 < lo <= frontal / 3 <= hi <= frontal and raises.agrees and raises.settled
+    assert checked["A random auxiliary VQA head lowers the NeuroNCAP score"].difference_ci is None  # not run
 
 
 def test_every_claim_has_rows_of_ours_on_both_sides():

@@ -39,6 +39,7 @@ from model.eval.planning import (
     OrientedBoxes,
     collision_rates,
     impact_speed,
+    l2_at_mean_per_plan,
     l2_report,
     neuroncap_score,
     plan_collisions,
@@ -52,6 +53,7 @@ from model.eval.tables import (
     check_claims,
     downsampling_table,
     existence_values,
+    paired_difference_ci,
     planning_values,
     subset_cells,
     table1,
@@ -419,6 +421,7 @@ def test_ego3d_scores_hand_case():
     assert scores.accuracy == {"Localization": pytest.approx(2 / 3), "Object_Centric_Relative_Distance": 1.0}
     assert scores.mcq_average == pytest.approx(3 / 4) and scores.mcq_macro == pytest.approx((2 / 3 + 1) / 2)
     assert scores.mcq_invalid == 1 and scores.distance_invalid == 1
+    assert scores.mcq_correct == (True, True, False, True)  # MCQ items in order; its mean is mcq_average
     assert scores.distance_l1 == pytest.approx((1.5 + 3.0) / 2)
     assert parse_choice("d", loc) is None  # letters are capitals, as the benchmark writes them
     assert parse_choice("left.", loc) == "D" and parse_distance("-3.5 m") == -3.5
@@ -435,6 +438,10 @@ def test_l2_conventions_hand_case():
     assert report.at == {1: 2.0, 2: 4.0, 3: 6.0}  # UniAD: waypoints 1, 3, 5
     assert report.average == {1: 1.5, 2: 2.5, 3: 3.5}  # VAD / ST-P3: mean up to t
     assert report.at_mean == pytest.approx(4.0) and report.count == 1
+    plans = np.concatenate([target, 3 * target])  # against two plans that stay put
+    per_plan = l2_at_mean_per_plan(np.zeros((2, 6, 2)), plans)
+    assert per_plan.tolist() == [4.0, 12.0]  # each plan's mean of its L2 at 1, 2, 3 s
+    assert per_plan.mean() == pytest.approx(l2_report(np.zeros((2, 6, 2)), plans).at_mean)
     valid = np.ones((2, 6), dtype=bool)
     valid[1, 4:] = False  # the second plan's target ends after 2 s
     two = l2_report(np.zeros((2, 6, 2)), np.concatenate([target, 2 * target]), valid)
@@ -550,6 +557,75 @@ def test_a_model_that_rarely_answers_yes_or_no_cannot_win_a_claim_by_default():
     # Half unparsed is still judged: the rule only removes rows that mostly did not answer.
     half = existence_report(classes, [None, None, True, False], truth)
     assert unparsed_majority(half) is None
+
+
+def test_paired_bootstrap_interval_hand_cases():
+    a = [1.0, 0.0, 1.0, 1.0, 0.0, 1.0]
+    assert paired_difference_ci(a, a) == (0.0, 0.0)  # the same answers: no difference at all
+    assert paired_difference_ci([x + 2 for x in a], a) == (2.0, 2.0)  # a constant shift is certain
+    lo, hi = paired_difference_ci([1.0, 0.0] * 10, [0.0, 1.0] * 10)  # as often better as worse
+    assert lo < 0 < hi and lo == pytest.approx(-hi, abs=0.11)
+    assert paired_difference_ci([1.0, 0.0] * 10, [0.0, 1.0] * 10) == (lo, hi)  # seeded
+    with pytest.raises(ValueError, match="equally long"):
+        paired_difference_ci([1.0, 2.0], [1.0])
+
+
+def _accuracy_items(correct: list[bool]) -> dict:
+    return {"avg": {i: 100.0 * c for i, c in enumerate(correct)}}
+
+
+def test_claims_carry_a_paired_interval_and_say_when_the_verdict_is_within_noise():
+    def rows(lm: list[bool], majority: list[bool]) -> list[Row]:
+        values = [{"avg": 100 * sum(v) / len(v)} for v in (lm, majority)]
+        return [
+            Row("BEVLM", values[0], "InternVL3-1B, B_UniAD", per_item=_accuracy_items(lm)),
+            Row("Majority", values[1], "Majority class", per_item=_accuracy_items(majority)),
+        ]
+
+    def claim(checked: list) -> object:
+        return next(c for c in checked if c.claim.text == "BEV tokens beat the majority class (Avg.)")
+
+    # 60 questions: right on 45 against the majority's 30, never worse on the same question.
+    clear = claim(check_claims("table1", rows([True] * 45 + [False] * 15, [True] * 30 + [False] * 30)))
+    assert clear.agrees and clear.difference_ci is not None and clear.difference_ci[0] > 0
+    assert clear.settled is True and "within noise" not in clear.describe()
+    # One question of 8 apart: the ordering holds but the interval covers 0.
+    close = claim(check_claims("table1", rows([True] * 5 + [False] * 3, [True] * 4 + [False] * 4)))
+    assert close.agrees and close.settled is False
+    assert "difference [" in close.describe() and "within noise" in close.describe()
+    assert "agrees (within noise)" in table1(rows([True] * 5 + [False] * 3, [True] * 4 + [False] * 4))
+    # The same answers: the difference is exactly 0 on every resample, so "beats" surely fails.
+    tie = claim(check_claims("table1", rows([True, False] * 4, [True, False] * 4)))
+    assert tie.difference_ci == (0.0, 0.0) and tie.agrees is False and tie.settled is True
+    # Rows scored on different items (one lost a question) are not paired: no interval.
+    lm, majority = rows([True, False, True], [True, True, False])
+    short = Row("Majority", majority.values, "Majority class", per_item={"avg": {0: 100.0, 1: 100.0}})
+    unpaired = claim(check_claims("table1", [lm, short]))
+    assert unpaired.difference_ci is None and unpaired.settled is None and unpaired.agrees is not None
+
+
+def test_a_closeness_claim_is_settled_only_when_the_interval_is_inside_or_outside_the_tolerance():
+    def detection_claim(lm: list[float], det: list[float]):
+        rows = [
+            Row(
+                "BEVLM",
+                {"avg": float(np.mean(lm))},
+                "InternVL3-1B, B_UniAD",
+                per_item={"avg": dict(enumerate(lm))},
+            ),
+            Row(
+                "Detection",
+                {"avg": float(np.mean(det))},
+                "Detection (UniAD)",
+                per_item={"avg": dict(enumerate(det))},
+            ),
+        ]
+        return next(c for c in check_claims("table1", rows) if c.claim.tolerance is not None)
+
+    assert detection_claim([50.0] * 20, [51.0] * 20).settled is True  # exactly 1 point apart: inside ±3
+    assert detection_claim([50.0] * 20, [60.0] * 20).settled is True  # exactly 10 apart: outside
+    wide = detection_claim([100.0, 0.0] * 5, [0.0, 100.0] * 5)  # 0 apart on average, but ± 50 per item
+    assert wide.agrees is not None and wide.settled is False
 
 
 def test_other_tables_render_in_the_paper_layouts():

@@ -60,6 +60,7 @@ class Ego3DScores:
     mcq_invalid: int  # MCQ answers that named no option
     distance_l1: float  # mean |predicted - true| metres over parsed numeric answers; NaN if none
     distance_invalid: int  # numeric answers without a number
+    mcq_correct: tuple[bool, ...] = ()  # per MCQ item, in item order (its mean is ``mcq_average``)
 
     @property
     def mcq_average(self) -> float:
@@ -82,6 +83,7 @@ def ego3d_scores(items: Sequence[Ego3DItem], answers: Sequence[str]) -> Ego3DSco
     counts: dict[str, int] = {}
     mcq_invalid = distance_invalid = 0
     errors: list[float] = []
+    mcq_correct: list[bool] = []
     for item, answer in zip(items, answers, strict=True):
         if item.category in MCQ_CATEGORIES:
             if item.options is None:
@@ -90,6 +92,7 @@ def ego3d_scores(items: Sequence[Ego3DItem], answers: Sequence[str]) -> Ego3DSco
             choice = parse_choice(answer, item.options)
             mcq_invalid += choice is None
             correct[item.category] = correct.get(item.category, 0) + (choice == item.answer)
+            mcq_correct.append(choice == item.answer)
         elif item.category == NUMERIC_CATEGORY:
             counts[item.category] = counts.get(item.category, 0) + 1
             metres = parse_distance(answer)
@@ -104,4 +107,5 @@ def ego3d_scores(items: Sequence[Ego3DItem], answers: Sequence[str]) -> Ego3DSco
         mcq_invalid=mcq_invalid,
         distance_l1=sum(errors) / len(errors) if errors else math.nan,
         distance_invalid=distance_invalid,
+        mcq_correct=tuple(mcq_correct),
     )

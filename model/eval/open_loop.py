@@ -22,7 +22,14 @@ from model.bev.encoder import BevEncoder
 from model.bev.planner import PlannerConfig, PlannerHead
 from model.data.geometry import invert_transform
 from model.data.sample import Box3D
-from model.eval.planning import L2Report, OrientedBoxes, collision_rates, l2_report, plan_collisions
+from model.eval.planning import (
+    L2Report,
+    OrientedBoxes,
+    collision_rates,
+    l2_at_mean_per_plan,
+    l2_report,
+    plan_collisions,
+)
 from model.lm.checkpoint import CONFIG_FILE, CheckpointError, load_checkpoint, read_checkpoint_info
 from model.train.config import ModelConfig, TrainConfig, apply_overrides
 from model.train.data import SplitItem, TrainSplit, spread
@@ -76,6 +83,7 @@ class OpenLoopResult:
     collision_average: dict[int, float]  # horizon s -> mean of the per-waypoint shares up to it
     samples: int  # plans scored
     l2_per_step: tuple[float, ...]  # mean L2 (m) at each waypoint, 0.5 s apart
+    l2_per_plan: dict[str, float]  # sample token -> that plan's L2 (m) averaged over 1/2/3 s (UniAD)
 
 
 def boxes_in_frame(boxes: tuple[Box3D, ...], T_now_from_then: np.ndarray) -> OrientedBoxes:
@@ -143,4 +151,8 @@ def evaluate_open_loop(
         collision_average=average,
         samples=len(items),
         l2_per_step=tuple(float(e) for e in np.linalg.norm(pred_ego - target_ego, axis=-1).mean(axis=0)),
+        l2_per_plan={
+            item.token: float(e)
+            for item, e in zip(items, l2_at_mean_per_plan(pred_ego, target_ego, cfg.dt_s), strict=True)
+        },
     )

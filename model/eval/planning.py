@@ -54,6 +54,14 @@ class L2Report:
         return float(np.mean([self.average[t] for t in HORIZONS_S]))
 
 
+def l2_at_mean_per_plan(pred_ego: np.ndarray, target_ego: np.ndarray, dt_s: float = 0.5) -> np.ndarray:
+    """(N,) each plan's mean of its L2 at 1, 2 and 3 s (UniAD convention): the per-plan values whose
+    mean is ``L2Report.at_mean`` when every target is valid up to 3 s."""
+    errors = np.linalg.norm(np.asarray(pred_ego, np.float64) - np.asarray(target_ego, np.float64), axis=-1)
+    steps = [round(t / dt_s) - 1 for t in HORIZONS_S]  # waypoint index of each horizon
+    return errors[:, steps].mean(axis=1)
+
+
 def l2_report(
     pred_ego: np.ndarray, target_ego: np.ndarray, valid: np.ndarray | None = None, dt_s: float = 0.5
 ) -> L2Report:

@@ -30,8 +30,8 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +92,7 @@ from model.eval.qa_eval import (
     select_open_ended,
 )
 from model.eval.tables import (
+    BOOTSTRAP_RESAMPLES,
     CLASS_HEADERS,
     PAPER_TABLE1,
     PAPER_TABLE4,
@@ -103,6 +104,7 @@ from model.eval.tables import (
     downsampling_table,
     ego3d_values,
     existence_values,
+    format_ci,
     language_table,
     language_values,
     planning_values,
@@ -504,6 +506,7 @@ class ExistenceSection:
     questions: list[ExistenceQuestion]
     reports: dict[str, ExistenceReport]  # model name or Baseline value -> report
     texts: dict[str, list[str]]  # model -> raw answers, in question order
+    correct: dict[str, list[bool]]  # model name or Baseline value -> per question, in question order
 
 
 def existence_section(qa: QaResult, caps: Caps) -> ExistenceSection:
@@ -512,13 +515,27 @@ def existence_section(qa: QaResult, caps: Caps) -> ExistenceSection:
     truth = [q.answer for q in questions]
     reports: dict[str, ExistenceReport] = {}
     texts: dict[str, list[str]] = {}
+    correct: dict[str, list[bool]] = {}
+
+    def score(name: str, predicted: Sequence[bool | None]) -> None:
+        reports[name] = existence_report(classes, predicted, truth)
+        correct[name] = [p == t for p, t in zip(predicted, truth, strict=True)]  # unparsed (None): wrong
+
     for baseline, predicted in qa.baselines.items():
-        reports[baseline.value] = existence_report(classes, predicted, truth)
+        score(baseline.value, predicted)
     queries = existence_queries(questions, caps.yes_no_tokens)
     for name, book in qa.books.items():
         texts[name] = book.answers(queries)
-        reports[name] = existence_report(classes, parsed_answers(texts[name]), truth)
-    return ExistenceSection(questions, reports, texts)
+        score(name, parsed_answers(texts[name]))
+    return ExistenceSection(questions, reports, texts, correct)
+
+
+def percent_per_item(correct: Sequence[bool] | None, *metrics: str) -> dict[str, dict[Hashable, float]]:
+    """Row.per_item for accuracy metrics in %, keyed by item index: 100 per right item, 0 per wrong."""
+    if correct is None:
+        return {}
+    values: dict[Hashable, float] = {i: 100.0 * c for i, c in enumerate(correct)}
+    return {m: values for m in metrics}
 
 
 @dataclass(frozen=True)
@@ -596,6 +613,7 @@ class OpenLoopSection:
     collision_average: dict[str, dict[int, float]]
     samples: dict[str, int]
     missing: dict[str, str]
+    l2_per_plan: dict[str, dict[str, float]] = field(default_factory=dict)  # model -> OpenLoopResult's
 
 
 def open_loop_section(
@@ -618,6 +636,7 @@ def open_loop_section(
         out.collision_at[name] = dict(result.collision_at)
         out.collision_average[name] = dict(result.collision_average)
         out.samples[name] = result.samples
+        out.l2_per_plan[name] = result.l2_per_plan
         progress.timed(f"open loop {name} ({result.samples} samples)", time.perf_counter() - start)
     return out
 
@@ -738,7 +757,10 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
         report = reports.get(baseline.value)
         values = existence_values(report) if report is not None else {}
         reason = None if report is not None else _missing(qa, "baselines")
-        rows.append(Row(_label(label, reason), values, paper if table == "table1" else None))
+        per_item = percent_per_item(s.existence.correct.get(baseline.value), "avg", "acc")
+        rows.append(
+            Row(_label(label, reason), values, paper if table == "table1" else None, per_item=per_item)
+        )
     for name, label, paper in (
         ("baseline", f"{llm}, B (baseline encoder)", "InternVL3-1B, B_UniAD"),
         ("distilled", f"{llm}, B (distilled encoder)", None),
@@ -747,7 +769,8 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
         report = reports.get(name)
         values = existence_values(report) if report is not None else {}
         label = _label(label, None if report is not None else _missing(qa, name))
-        rows.append(Row(label, values, paper, unchecked=unparsed_majority(report)))
+        per_item = percent_per_item(s.existence.correct.get(name), "avg", "acc")
+        rows.append(Row(label, values, paper, unchecked=unparsed_majority(report), per_item=per_item))
     return rows
 
 
@@ -781,7 +804,8 @@ def ego3d_rows(s: Sections) -> list[Row]:
             if scores.mcq_invalid * 2 > mcq
             else None
         )
-        rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text, unchecked))
+        per_item = percent_per_item(scores.mcq_correct, "avg")
+        rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text, unchecked, per_item))
     return rows
 
 
@@ -805,7 +829,14 @@ VQA_LABELS: dict[str, tuple[str, str, frozenset[str]]] = {
 }
 
 
-def _plan_values(s: Sections, name: str) -> tuple[dict[str, float], str | None]:
+@dataclass(frozen=True)
+class PlanRow:
+    values: dict[str, float]
+    reason: str | None
+    per_item: dict[str, dict[Hashable, float]]
+
+
+def _plan_row(s: Sections, name: str) -> PlanRow:
     l2 = s.open_loop.l2.get(name)
     ncap = s.closed_loop.summaries.get(name)
     reasons = [r for r in (s.open_loop.missing.get(name), s.closed_loop.missing.get(name)) if r]
@@ -814,22 +845,37 @@ def _plan_values(s: Sections, name: str) -> tuple[dict[str, float], str | None]:
         reason = reasons[0] if len(set(reasons)) == 1 else "; ".join(reasons) or "not run"
     elif reasons:
         reason = "partly " + "; ".join(reasons)
-    return planning_values(l2, ncap), reason
+    values = planning_values(l2, ncap)
+    per_item: dict[str, dict[Hashable, float]] = {}
+    if l2 is not None and name in s.open_loop.l2_per_plan:
+        per_item["l2_avg"] = dict(s.open_loop.l2_per_plan[name])
+    runs = s.closed_loop.runs.get(name)
+    if ncap is not None and runs:
+        scores: dict[Hashable, float] = {(r.scenario, r.seed): r.score for r in runs}
+        # The score is a mean over types of means over variants; it equals the plain mean over runs
+        # only when every variant has one run per seed, which the pairing needs anyway.
+        if len(scores) == len(runs) and math.isclose(
+            sum(scores.values()) / len(scores), ncap.score.mean, abs_tol=1e-9
+        ):
+            per_item["score"] = scores
+    return PlanRow(values, reason, per_item)
 
 
 def table4_rows(s: Sections) -> list[Row]:
     rows = []
     for name, (label, paper) in PLAN_LABELS.items():
-        values, reason = _plan_values(s, name)
-        rows.append(Row(_label(label, reason), values, paper))
+        plan = _plan_row(s, name)
+        rows.append(Row(_label(label, plan.reason), plan.values, paper, per_item=plan.per_item))
     return rows
 
 
 def vqa_rows(s: Sections) -> list[Row]:
     rows = []
     for name, (label, paper, subsets) in VQA_LABELS.items():
-        values, reason = _plan_values(s, name)
-        rows.append(Row(_label(label, reason), values, paper, subset_cells(subsets)))
+        plan = _plan_row(s, name)
+        rows.append(
+            Row(_label(label, plan.reason), plan.values, paper, subset_cells(subsets), per_item=plan.per_item)
+        )
     return rows
 
 
@@ -853,8 +899,15 @@ def downsampling_rows(s: Sections) -> list[Row]:
         if lang is not None:
             values.update(language_values(lang))
         reason = None if report is not None else _missing(s.qa, name)
+        per_item = percent_per_item(s.existence.correct.get(name), "avg")
         rows.append(
-            Row(_label(f"{llm}, {method}", reason), values, paper, unchecked=unparsed_majority(report))
+            Row(
+                _label(f"{llm}, {method}", reason),
+                values,
+                paper,
+                unchecked=unparsed_majority(report),
+                per_item=per_item,
+            )
         )
     return rows
 
@@ -1177,9 +1230,27 @@ def claim_json(claim: CheckedClaim) -> dict:
         reasons["our_row"] = "no row of this run mirrors the paper row"
     if claim.unchecked is not None:
         out["not_checked_because"] = claim.unchecked
+    out["difference_ci95"] = None if claim.difference_ci is None else list(claim.difference_ci)
+    out["within_noise"] = None if claim.settled is None else not claim.settled
+    if claim.difference_ci is None:
+        reasons["difference_ci95"] = "no paired per-item values for both rows"
+    if claim.settled is None:
+        reasons["within_noise"] = "no verdict or no interval"
     if reasons:
         out["null_reasons"] = reasons
     return out
+
+
+def noise_summary(claims: Sequence[CheckedClaim]) -> str:
+    """One sentence: how many verdicts have an interval, and how many of those survive it."""
+    judged = [c for c in claims if c.settled is not None]
+    unsure = [c for c in judged if not c.settled]
+    without = sum(1 for c in claims if c.agrees is not None and c.difference_ci is None)
+    return (
+        f"Of the verdicts, {len(judged)} come with a 95 % interval of the difference and "
+        f"{len(unsure)} of those are within noise; {without} have no interval (their values are not "
+        "means over paired items)."
+    )
 
 
 def verdict(claim: CheckedClaim) -> str:
@@ -1349,15 +1420,22 @@ def readme(s: Sections, options: EvalOptions, meta: Mapping[str, Any], plot_name
         f"{counts['not checked']} not checked** (a row not run, a value undefined, or a model whose "
         "answers were mostly not in the asked form).",
         "",
-        "| Claim | Table | Paper | This run | Verdict |",
-        "|---|---|---|---|---|",
+        f"{noise_summary(claims)} The interval is a paired bootstrap over the items both rows were "
+        f"scored on (questions, closed-loop runs or plans; {BOOTSTRAP_RESAMPLES} resamples, seeded): "
+        "a verdict is *within noise* when the interval crosses the claim's boundary (0, or ± its "
+        "tolerance).",
+        "",
+        "| Claim | Table | Paper | This run | Difference, 95 % CI | Verdict |",
+        "|---|---|---|---|---|---|",
     ]
     for c in claims:
         ours = "not run" if c.ours is None else f"{_fmt(c.ours[0])} vs {_fmt(c.ours[1])}"
         why = "" if c.unchecked is None else f" ({c.unchecked})"
+        noise = ", within noise" if c.settled is False else ""
+        ci = "—" if c.difference_ci is None else format_ci(c.difference_ci)
         lines.append(
             f"| {c.claim.text} | {c.claim.table} | {_fmt(c.paper[0])} vs {_fmt(c.paper[1])} | {ours} | "
-            f"{verdict(c)}{why} |"
+            f"{ci} | {verdict(c)}{noise}{why} |"
         )
     not_run = [
         f"- {section}, {name}: {reason}"

@@ -15,8 +15,10 @@ metres, NeuroNCAP score 0-5, collision rate as a fraction, impact speed in m/s.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.language import DriveLMScores, LanguageScores
@@ -282,6 +284,10 @@ class Row:
     # Why a claim on this row cannot be judged although it has numbers (e.g. a model that never
     # answered in the expected form scores 0, which would "win" any comparison against it).
     unchecked: str | None = None
+    # metric -> {item key: value}, one value per item (question, closed-loop run, plan) whose mean is
+    # ``values[metric]``. A key names the same item in every row, so two rows' values pair up for the
+    # claims' ``difference_ci``.
+    per_item: Mapping[str, Mapping[Hashable, float]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -291,6 +297,8 @@ class CheckedClaim:
     ours: tuple[float, float] | None  # None when this run has no rows for both sides
     row: str | None  # the label of our row for ``claim.a``
     unchecked: str | None = None  # why the claim is not judged although both rows have numbers
+    # 95 % paired-bootstrap interval of ours[0] - ours[1]; None without per-item values on both rows
+    difference_ci: tuple[float, float] | None = None
 
     @property
     def paper_holds(self) -> bool | None:
@@ -306,12 +314,53 @@ class CheckedClaim:
             return None
         return self.ours_holds == self.paper_holds
 
+    @property
+    def settled(self) -> bool | None:
+        """Whether the verdict survives resampling: the claim read on the difference is the same at
+        both ends of its interval, i.e. the interval does not cross the claim's boundary (0 for an
+        ordering, ±tolerance for closeness). None when there is no verdict or no interval."""
+        if self.agrees is None or self.difference_ci is None:
+            return None
+        lo, hi = self.difference_ci
+        tol = self.claim.tolerance
+        if tol is not None and lo < -tol and hi > tol:
+            return False  # both ends outside the tolerance, on either side of it
+        # The claim read on the difference alone (a - b against 0) is monotone on each side, so the
+        # two ends agreeing means every difference in between agrees.
+        return self.claim.holds(lo, 0.0) == self.claim.holds(hi, 0.0)
+
     def describe(self) -> str:
         paper = f"paper {_num(self.paper[0])} vs {_num(self.paper[1])}"
         ours = "not run here" if self.ours is None else f"here {_num(self.ours[0])} vs {_num(self.ours[1])}"
         verdict = {True: "agrees", False: "**disagrees**", None: "not checked"}[self.agrees]
-        why = "" if self.unchecked is None else f"; {self.unchecked}"
-        return f"{verdict}: {self.claim.text} ({paper}; {ours}{why})"
+        extra = "" if self.unchecked is None else f"; {self.unchecked}"
+        if self.difference_ci is not None:
+            extra += f"; difference {format_ci(self.difference_ci)}"
+            if self.settled is False:
+                extra += ", within noise"
+        return f"{verdict}: {self.claim.text} ({paper}; {ours}{extra})"
+
+
+def format_ci(ci: tuple[float, float]) -> str:
+    return f"[{ci[0]:+.2f}, {ci[1]:+.2f}]"
+
+
+BOOTSTRAP_RESAMPLES = 4000
+
+
+def paired_difference_ci(
+    a: Sequence[float], b: Sequence[float], level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of mean(a) - mean(b), resampling items (a[i] and b[i] are one
+    item under two models, so the pairing cancels the items' own difficulty). Seeded: the same
+    inputs give the same interval. numpy only (scipy.stats.bootstrap would be the one use of scipy)."""
+    diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)  # (n,)
+    if diff.ndim != 1 or len(diff) < 2 or len(a) != len(b):
+        raise ValueError(f"need two equally long sequences of at least 2 items, got {len(a)} and {len(b)}")
+    rng = np.random.default_rng(0)
+    means = diff[rng.integers(0, len(diff), size=(resamples, len(diff)))].mean(axis=1)  # (resamples,)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
 
 
 def check_claims(
@@ -333,7 +382,16 @@ def check_claims(
         if a is not None and b is not None and claim.metric in a.values and claim.metric in b.values:
             ours = (float(a.values[claim.metric]), float(b.values[claim.metric]))
         unchecked = "; ".join(r.unchecked for r in (a, b) if r is not None and r.unchecked) or None
-        out.append(CheckedClaim(claim, paper_values, ours, a.label if a is not None else None, unchecked))
+        ci = None
+        if ours is not None and a is not None and b is not None:
+            items_a, items_b = a.per_item.get(claim.metric), b.per_item.get(claim.metric)
+            # Only on the very same items: a row that lost some (a failed run) has no interval.
+            if items_a is not None and items_b is not None and items_a.keys() == items_b.keys():
+                keys = list(items_a)
+                if len(keys) >= 2:
+                    ci = paired_difference_ci([items_a[k] for k in keys], [items_b[k] for k in keys])
+        label = a.label if a is not None else None
+        out.append(CheckedClaim(claim, paper_values, ours, label, unchecked, ci))
     return out
 
 
@@ -397,9 +455,13 @@ def render_table(
         if not verdicts:
             verdict = "" if row.unchecked is None else f"not judged: {row.unchecked}"
         elif all(c.agrees for c in verdicts):
-            verdict = "agrees"
+            verdict = "agrees" + (" (within noise)" if any(c.settled is False for c in verdicts) else "")
         else:
-            verdict = "disagrees: " + "; ".join(c.claim.text for c in verdicts if not c.agrees)
+            verdict = "disagrees: " + "; ".join(
+                c.claim.text + (" (within noise)" if c.settled is False else "")
+                for c in verdicts
+                if not c.agrees
+            )
         body.append([row.label, *(c.cell(row.values, row.text) for c in columns), verdict])
     for name, values in PAPER_TABLES[table].items():
         text = (paper_text or {}).get(name, {})
