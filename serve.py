@@ -170,6 +170,7 @@ def start(config: ServeConfig):
             models,
             max_new_tokens=config.max_new_tokens,
             queue_size=config.queue_size,
+            waiting_line=config.waiting_line,
             cache_entries=config.cache_entries,
         )
     except DataError as e:

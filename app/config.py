@@ -38,7 +38,8 @@ class ServeConfig:
     port: int = DEFAULT_PORT
     max_new_tokens: int = 32
     cache_entries: int = 8  # (model, sample) BEV-prefix entries kept in memory
-    queue_size: int = 4  # pending model jobs before "busy"
+    queue_size: int = 4  # pending model jobs before questions wait in line
+    waiting_line: int = 16  # questions that may wait for a queue slot, in arrival order, before "busy"
     threads: int = 2  # torch CPU threads
 
     @property

@@ -3,7 +3,9 @@
 Why one thread: the two BevLMs share one frozen LLM whose attention implementation is switched per
 call (``attention_implementation``), and CPU inference gains nothing from running two at once. Callers
 (GUI threads, tests) get ``concurrent.futures.Future``s to wait on or poll; a full queue answers
-:class:`QaBusy` at once instead of piling work up.
+:class:`QaBusy` at once instead of piling work up. Questions asked with ``wait=True`` (a tab's chat)
+may instead take a place in a bounded waiting line, served in arrival order: without it, a tab told
+"busy" retries with no place in line, and under load some tabs lose the race again and again.
 
 Per (model, sample) the worker keeps the encoded BEV tokens and the KV cache of the prompt prefix
 (:class:`EncodedSample`, LRU-bounded), so a follow-up question on the same key frame only runs the
@@ -88,12 +90,19 @@ class QaService:
         cache_entries: int = 8,
         max_new_tokens: int = 32,
         prefetch_slots: int = 4,
+        waiting_line: int = 0,
+        max_wait_s: float = 900.0,
     ) -> None:
         if queue_size < 1 or cache_entries < 1 or max_new_tokens < 1:
             raise ValueError("queue_size, cache_entries and max_new_tokens must be >= 1")
+        if waiting_line < 0 or max_wait_s <= 0:
+            raise ValueError("waiting_line must be >= 0 and max_wait_s > 0")
         self.models = models
         self._load_sample = load_sample
         self._queue_size = queue_size
+        self._waiting_line = waiting_line
+        self._max_wait_s = max_wait_s
+        self._line: deque[object] = deque()  # tickets of the questions waiting for a queue slot, oldest first
         self._cache_entries = cache_entries
         self.max_new_tokens = max_new_tokens
         self._jobs: deque[_Job] = deque()
@@ -121,9 +130,10 @@ class QaService:
         question: str,
         progress: Progress | None = None,
         with_faithfulness: bool = True,
+        wait: bool = False,
     ) -> Future[QaAnswer]:
         """Queue a question; the future resolves to a :class:`QaAnswer`. Raises QaBusy when full."""
-        return self.ask_many([model_name], sample_token, question, progress, with_faithfulness)[0]
+        return self.ask_many([model_name], sample_token, question, progress, with_faithfulness, wait)[0]
 
     def ask_many(
         self,
@@ -132,8 +142,13 @@ class QaService:
         question: str,
         progress: Progress | None = None,
         with_faithfulness: bool = True,
+        wait: bool = False,
     ) -> list[Future[QaAnswer]]:
-        """The same question to several models, queued all together or not at all (QaBusy)."""
+        """The same question to several models, queued all together or not at all (QaBusy).
+
+        With ``wait``, a full queue does not answer busy at once: the call blocks in the waiting line
+        (``progress`` hears how many requests are ahead) until its turn, and is busy only when the
+        line is full too, or after ``max_wait_s``."""
         for name in model_names:
             self.model(name)
         jobs = [
@@ -143,7 +158,7 @@ class QaService:
             )
             for name in model_names
         ]
-        self._submit(jobs)
+        self._submit(jobs, wait, progress)
         return [job.future for job in jobs]
 
     def attribute(
@@ -183,7 +198,7 @@ class QaService:
                     if key in self._prefetch:
                         self._prefetch.remove(key)
                     self._prefetch.append(key)
-            self._cond.notify()
+            self._cond.notify_all()  # the worker and the waiting line share the condition
 
     def is_cached(self, model_name: str, sample_token: str) -> bool:
         with self._cond:
@@ -209,14 +224,42 @@ class QaService:
     def _job(run: Callable[[], object], label: str) -> _Job:
         return _Job(run=run, future=Future(), label=label)
 
-    def _submit(self, jobs: list[_Job]) -> None:
-        with self._cond:
-            if self._closed:
-                raise QaBusy("the model worker has stopped")
-            if len(self._jobs) + len(jobs) > self._queue_size:
-                raise QaBusy(f"the model is busy ({len(self._jobs)} requests waiting); try again in a moment")
-            self._jobs.extend(jobs)
-            self._cond.notify()
+    def _submit(self, jobs: list[_Job], wait: bool = False, progress: Progress | None = None) -> None:
+        ticket: object | None = None
+        reported: int | None = None
+        deadline = time.monotonic() + self._max_wait_s
+        try:
+            while True:
+                with self._cond:
+                    if self._closed:
+                        raise QaBusy("the model worker has stopped")
+                    first = self._line[0] is ticket if self._line else ticket is None
+                    if first and len(self._jobs) + len(jobs) <= self._queue_size:
+                        self._jobs.extend(jobs)
+                        self._cond.notify_all()
+                        return
+                    if ticket is None:
+                        if not wait or len(self._line) >= self._waiting_line:
+                            raise QaBusy(
+                                f"the model is busy ({len(self._jobs)} requests queued, {len(self._line)} "
+                                "waiting in line); try again in a moment"
+                            )
+                        ticket = object()
+                        self._line.append(ticket)
+                    ahead = len(self._jobs) + self._line.index(ticket)
+                    if ahead == reported:
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            raise QaBusy(f"waited {self._max_wait_s:.0f} s for the model; try again later")
+                        self._cond.wait(timeout=min(left, 1.0))
+                        continue
+                reported = ahead  # reported outside the lock: the callback updates the GUI
+                _report(progress, f"waiting for the model: {ahead} request{'s' if ahead != 1 else ''} ahead…")
+        finally:
+            if ticket is not None:
+                with self._cond:
+                    self._line.remove(ticket)
+                    self._cond.notify_all()
 
     def _loop(self) -> None:
         while True:
@@ -227,6 +270,8 @@ class QaService:
                     return
                 job = self._jobs.popleft() if self._jobs else None
                 key = self._prefetch.pop() if job is None else None
+                if job is not None and self._line:
+                    self._cond.notify_all()  # a queue slot is free: the head of the line may move up
             if job is not None:
                 if not job.future.set_running_or_notify_cancel():
                     continue

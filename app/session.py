@@ -72,7 +72,7 @@ class GroundMap(enum.Enum):
 
 class TurnStatus(enum.Enum):
     OK = "ok"
-    BUSY = "busy"  # the worker's queue (or this tab's previous question) is still full
+    BUSY = "busy"  # the worker's queue and waiting line (or this tab's previous question) are still full
     INVALID = "invalid"  # the question or the state was not usable
     FAILED = "failed"  # the model raised; the message says what
 
@@ -239,6 +239,7 @@ class Backend:
         cache_entries: int = 8,
         max_new_tokens: int = 32,
         image_cache_samples: int = 48,
+        waiting_line: int = 16,
     ) -> None:
         check_viewable(models)  # before the worker starts: ModelLoadError naming the checkpoint
         self.dataset = dataset
@@ -258,6 +259,8 @@ class Backend:
             queue_size=queue_size,
             cache_entries=cache_entries,
             max_new_tokens=max_new_tokens,
+            waiting_line=waiting_line,
+            max_wait_s=ANSWER_TIMEOUT_S,
         )
         self._images: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._image_cache_samples = image_cache_samples
@@ -497,7 +500,8 @@ class Session:
             scene_name = self._scene.name if self._scene else ""
         try:
             try:
-                futures = self.backend.qa.ask_many(names, token, text, progress, with_faithfulness)
+                # A chat question waits in line rather than answering busy at once (fair under load).
+                futures = self.backend.qa.ask_many(names, token, text, progress, with_faithfulness, wait=True)
             except QaBusy as e:
                 return TurnResult(TurnStatus.BUSY, str(e), text, token)
             try:

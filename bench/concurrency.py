@@ -1,16 +1,18 @@
 """Load on the viewer backend with the real default models; prints JSON (last stdout line).
 
     .venv/bin/python bench/concurrency.py [--clients 8] [--questions 20] [--dataroot data/demo]
-        [--llm smollm2] [--threads 2] [--json-out PATH]
+        [--llm smollm2] [--threads 2] [--waiting-line 16] [--json-out PATH]
 
 ``--clients`` threads, each with its own ``Session`` (a browser tab), ask ``--questions`` DriveLM
 questions each, at once, over several key frames and with baseline, distilled and both models in turn:
-SmolLM2 and the shipped checkpoints (``checkpoints/{baseline,distilled}``; seeded random weights where
-missing, as the viewer does). The single model worker answers them one job at a time behind its
-bounded queue; a client told "busy" waits a little and asks again, as a person would.
+SmolLM2 and the shipped checkpoints (``checkpoints/{baseline,distilled}``). The single model worker
+answers them one job at a time behind its bounded queue; a question that finds the queue full waits in
+the arrival-ordered waiting line (``--waiting-line`` places, the viewer's default; 0 turns it off), and
+a client told "busy" waits a little and asks again, as a person would.
 
-Figures: answer latency (``Session.ask`` of the answered call, queue wait included) and latency with
-the busy retries, p50 / p95 / max; busy replies; answers per second; answers whose question, sample or
+Figures: answer latency (``Session.ask`` of the answered call, queue and line wait included) and
+latency with the busy retries, p50 / p95 / max, and the slowest client's worst latency with retries
+(a starved tab shows here); busy replies; answers per second; answers whose question, sample or
 models differ from the request (``mismatched``, must be 0); the RSS before and after; the load average
 (the figures depend on what else runs on the machine).
 """
@@ -59,17 +61,25 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=8)
     parser.add_argument("--questions", type=int, default=20, help="per client")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument(
+        "--waiting-line", type=int, default=None, help="places in the waiting line (default: the viewer's)"
+    )
     parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
     args = parser.parse_args()
     if args.clients < 1 or args.questions < 1:
         parser.error("--clients and --questions must be >= 1")
+    if args.waiting_line is not None and args.waiting_line < 0:
+        parser.error("--waiting-line must be >= 0")
+    from app.config import ServeConfig
+
+    waiting_line = ServeConfig().waiting_line if args.waiting_line is None else args.waiting_line
 
     import torch
 
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
-    backend = _backend(args.dataroot, args.llm)
+    backend = _backend(args.dataroot, args.llm, waiting_line)
     startup_s = time.perf_counter() - t0
     rss_before = _rss_mb()
     try:
@@ -101,6 +111,7 @@ def main() -> None:
         "threads": args.threads,
         "clients": args.clients,
         "questions_per_client": args.questions,
+        "waiting_line": waiting_line,
         "startup_s": round(startup_s, 2),
         "answers": len(answer_s),
         "failed": [f for s in done for f in s.failed],
@@ -111,6 +122,9 @@ def main() -> None:
         "answers_per_s": round(len(answer_s) / wall_s, 3) if wall_s > 0 else None,
         "answer_latency_s": _summary(answer_s),
         "latency_with_retries_s": _summary(total_s),
+        "slowest_client_max_s": round(max(max(s.total_s) for s in done if s.total_s), 3)
+        if any(s.total_s for s in done)
+        else None,
         "rss_mb": {"before": round(rss_before), "after": round(_rss_mb())},
         "load_average": {
             "before": [round(x, 2) for x in load_before],
@@ -122,8 +136,8 @@ def main() -> None:
     print(json.dumps(result))
 
 
-def _backend(dataroot: Path, llm_arg: str):
-    """What serve.py builds: the split, the LLM, the two checkpoints (random weights where missing)."""
+def _backend(dataroot: Path, llm_arg: str, waiting_line: int):
+    """What serve.py builds: the split, the LLM, the two checkpoints."""
     from app.config import DEFAULT_BASELINE, DEFAULT_DISTILLED, resolve_dataset
     from app.models import load_models
     from app.session import Backend
@@ -139,7 +153,7 @@ def _backend(dataroot: Path, llm_arg: str):
     models = load_models(
         llm, {"baseline": DEFAULT_BASELINE, "distilled": DEFAULT_DISTILLED}, ModelConfig(llm=llm_arg)
     )
-    return Backend.open(paths, models)
+    return Backend.open(paths, models, waiting_line=waiting_line)
 
 
 def _client(backend, client: int, questions: int, out: list) -> None:

@@ -32,7 +32,9 @@ from app.session import (
     Backend,
     GroundMap,
     ModelChoice,
+    Session,
     SessionError,
+    TurnResult,
     TurnStatus,
     judge_answer,
     normalize_answer,
@@ -129,12 +131,16 @@ def write_tiny_split(root: Path, scenes: int = 2, samples_per_scene: int = 3) ->
     return TinySplit(resolve_dataset(root, None, None), names, tokens)
 
 
-def make_backend(split: TinySplit, llm=None, queue_size: int = 4, checkpoints: dict | None = None) -> Backend:
+def make_backend(
+    split: TinySplit, llm=None, queue_size: int = 4, checkpoints: dict | None = None, waiting_line: int = 16
+) -> Backend:
     llm = llm if llm is not None else load_llm(TinySpec())
     root = split.paths.dataroot
     dirs = checkpoints or {BASELINE: root / "no-baseline", DISTILLED: root / "no-distilled"}
     models = load_models(llm, dirs, tiny_model_config())
-    return Backend.open(split.paths, models, queue_size=queue_size, max_new_tokens=6)
+    return Backend.open(
+        split.paths, models, queue_size=queue_size, max_new_tokens=6, waiting_line=waiting_line
+    )
 
 
 @pytest.fixture(scope="module")
@@ -368,31 +374,101 @@ def test_bad_questions_get_messages_not_exceptions(backend, split):
     assert session.conversation_markdown().startswith("_Ask")  # nothing was added
 
 
-def test_busy_queue_answers_busy_instead_of_piling_up(split, llm):
-    backend = make_backend(split, llm, queue_size=1)
-    try:
-        gate = threading.Event()
-        started = threading.Event()
-        session = backend.new_session()
-        session.open_scene(split.scene_names[0])
-        token = session.sample_token
+class _HeldWorker:
+    """Blocks the model worker inside a first job until ``release``; the queue's one slot is taken too."""
+
+    def __init__(self, backend: Backend, token: str) -> None:
+        self.gate, started = threading.Event(), threading.Event()
 
         def hold(_text: str) -> None:  # the first job's progress callback blocks the worker
             started.set()
-            gate.wait(timeout=30)
+            self.gate.wait(timeout=30)
 
-        first = backend.qa.ask(BASELINE, token, "first?", progress=hold)
+        self.first = backend.qa.ask(BASELINE, token, "first?", progress=hold)
         assert started.wait(timeout=30)
-        second = backend.qa.ask(BASELINE, token, "second?")  # waits in the single slot
-        with pytest.raises(QaBusy, match="busy"):
-            backend.qa.ask(BASELINE, token, "third?")
-        turn = session.ask("fourth?")
-        assert turn.status is TurnStatus.BUSY and "busy" in turn.message
-        gate.set()
-        assert first.result(timeout=60).answer is not None and second.result(timeout=60).answer is not None
-        assert session.ask("fifth?").ok  # free again
+        self.second = backend.qa.ask(BASELINE, token, "second?")  # waits in the single slot
+
+    def release(self) -> None:
+        self.gate.set()
+        assert self.first.result(timeout=60).answer is not None
+        assert self.second.result(timeout=60).answer is not None
+
+
+def _tabs(backend: Backend, split: TinySplit, count: int) -> list[Session]:
+    tabs = [backend.new_session() for _ in range(count)]
+    for tab in tabs:
+        tab.open_scene(split.scene_names[0])
+        tab.set_model_choice("baseline")
+    return tabs
+
+
+def test_busy_queue_answers_busy_instead_of_piling_up(split, llm):
+    backend = make_backend(split, llm, queue_size=1, waiting_line=1)
+    held = None
+    try:
+        waiting_tab, late_tab = _tabs(backend, split, 2)
+        held = _HeldWorker(backend, waiting_tab.sample_token)
+        with pytest.raises(QaBusy, match="busy"):  # no waiting line for calls that do not ask to wait
+            backend.qa.ask(BASELINE, waiting_tab.sample_token, "third?")
+        heard: list[str] = []
+        in_line = threading.Event()
+
+        def progress(text: str) -> None:
+            heard.append(text)
+            in_line.set()
+
+        turns: list[TurnResult] = []
+        thread = threading.Thread(target=lambda: turns.append(waiting_tab.ask("fourth?", progress=progress)))
+        thread.start()
+        assert in_line.wait(timeout=30)  # the chat question took the line's one place
+        assert heard[0] == "waiting for the model: 1 request ahead…"  # "second?" is queued before it
+        turn = late_tab.ask("fifth?")  # queue and line full: busy at once, explicit
+        assert (
+            turn.status is TurnStatus.BUSY and "busy" in turn.message and "1 waiting in line" in turn.message
+        )
+        held.release()
+        thread.join(timeout=60)
+        assert turns and turns[0].ok and turns[0].question == "fourth?"
+        assert late_tab.ask("sixth?").ok  # free again
     finally:
-        gate.set()
+        if held is not None:
+            held.gate.set()
+        backend.close()
+
+
+def test_waiting_questions_are_answered_in_arrival_order(split, llm):
+    backend = make_backend(split, llm, queue_size=1, waiting_line=3)
+    held = None
+    try:
+        tabs = _tabs(backend, split, 3)
+        held = _HeldWorker(backend, tabs[0].sample_token)
+        started: list[int] = []  # tab numbers, in the order the worker began their answers
+        threads, results = [], {}
+        for n, tab in enumerate(tabs):
+            in_line = threading.Event()
+
+            def progress(text: str, n=n, in_line=in_line) -> None:
+                if text.startswith("waiting"):
+                    in_line.set()
+                elif n not in started:
+                    started.append(n)  # called from the worker thread, one job at a time
+
+            thread = threading.Thread(
+                target=lambda n=n, tab=tab, progress=progress: results.__setitem__(
+                    n, tab.ask(f"question {n}?", progress=progress)
+                )
+            )
+            thread.start()
+            assert in_line.wait(timeout=30)  # in line before the next tab asks: a known arrival order
+            threads.append(thread)
+        held.release()
+        for thread in threads:
+            thread.join(timeout=60)
+        assert started == [0, 1, 2]
+        assert all(results[n].ok and results[n].question == f"question {n}?" for n in range(3))
+    finally:
+        if held is not None:
+            held.gate.set()
         backend.close()
 
 
