@@ -196,6 +196,14 @@ class ModelEntry:
         so an evaluation started beside a training run picks up checkpoints that finish meanwhile."""
         return checkpoint_problem(self.directory)
 
+    def usable(self, missing: dict[str, str]) -> bool:
+        """True when the checkpoint can be used now; otherwise its reason goes into ``missing``. The
+        state is read once: a checkpoint can finish between two looks."""
+        problem = self.missing
+        if problem is not None:
+            missing[self.name] = problem
+        return problem is None
+
 
 QA_MODELS: tuple[str, ...] = (
     "baseline",
@@ -399,9 +407,7 @@ def run_qa(
     baselines: dict[Baseline, list[bool]] = {}
     fit = None
     for name in QA_MODELS:
-        problem = entries[name].missing
-        if problem is not None:
-            missing[name] = problem
+        if not entries[name].usable(missing):
             continue
         try:
             vm = load_models(llm, {name: entries[name].directory}, ModelConfig(), required=frozenset({name}))
@@ -622,9 +628,7 @@ def open_loop_section(
     out = OpenLoopSection({}, {}, {}, {}, {})
     for name in PLAN_MODELS:
         entry = entries[name]
-        problem = entry.missing  # read once: a checkpoint can finish between two looks
-        if problem is not None:
-            out.missing[name] = problem
+        if not entry.usable(out.missing):
             continue
         start = time.perf_counter()
         try:
@@ -667,9 +671,7 @@ def closed_loop_section(
     cap = caps.max_closed_loop_models
     for name in PLAN_MODELS:
         entry = entries[name]
-        problem = entry.missing  # read once: a checkpoint can finish between two looks
-        if problem is not None:
-            out.missing[name] = problem
+        if not entry.usable(out.missing):
             continue
         if cap is not None and len(out.runs) >= cap:
             out.missing[name] = f"not run: the closed loop is capped at {cap} model(s) (Caps)"
@@ -774,13 +776,18 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
     return rows
 
 
+def mostly_unparsed(invalid: int, total: int, what: str) -> str | None:
+    """Why a row cannot support a claim: when more than half of its answers are not in the asked
+    form, its score measures the answer's form, not what the model knows about the scene, and a
+    comparison against it would be won by default. None when the row can be judged."""
+    return f"{invalid} of {total} {what}" if invalid * 2 > total else None
+
+
 def unparsed_majority(report: ExistenceReport | None) -> str | None:
-    """Why a BEVLM existence row cannot support a claim: when most of its answers are neither yes nor
-    no, its accuracy measures the answer's form, not what the model knows about the scene, and a
-    comparison against it would be won by default."""
-    if report is None or report.overall.invalid * 2 <= report.overall.n:
+    """``mostly_unparsed`` for a BEVLM existence row."""
+    if report is None:
         return None
-    return f"{report.overall.invalid} of {report.overall.n} answers were neither Yes nor No"
+    return mostly_unparsed(report.overall.invalid, report.overall.n, "answers were neither Yes nor No")
 
 
 def ego3d_rows(s: Sections) -> list[Row]:
@@ -798,11 +805,8 @@ def ego3d_rows(s: Sections) -> list[Row]:
             rows.append(Row(_label(label, reason), {}, paper))
             continue
         text = {"encoder": f"{facts.encoder_params / 1e6:.1f}M"}
-        mcq = sum(scores.counts.get(c, 0) for c in scores.accuracy)
-        unchecked = (
-            f"{scores.mcq_invalid} of {mcq} multiple-choice answers named no option"
-            if scores.mcq_invalid * 2 > mcq
-            else None
+        unchecked = mostly_unparsed(
+            scores.mcq_invalid, len(scores.mcq_correct), "multiple-choice answers named no option"
         )
         per_item = percent_per_item(scores.mcq_correct, "avg")
         rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text, unchecked, per_item))
