@@ -97,10 +97,6 @@ class TabUi:
             control_width="large", dark_mode=False, show_share_button=False, brand_color=BRAND_RGB
         )
         gui.set_panel_label("BEVLM Viewer")
-        banner = self.backend.banner
-        self.banner = gui.add_markdown(
-            f"**⚠ {escape_markdown(banner)}**" if banner else "", visible=bool(banner)
-        )
         self.status = gui.add_markdown("")
 
         with gui.add_folder("Scene"):

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 import torch
 
-from app.models import ModelSet, ViewerModel
-from model.bev.inputs import ego_motion, samples_to_batch
+from app.models import ModelSet
+from model.assemble import LoadedBevLm
+from model.bev.history import KeyFrameBev
 from model.data.sample import Sample
 from model.lm.attribution import AttributionMap, Faithfulness, faithfulness, raw_attention, relevancy, rollout
 from model.lm.bevlm import Answer, BevPrefix
@@ -108,8 +109,19 @@ class QaService:
         self._jobs: deque[_Job] = deque()
         self._prefetch: deque[tuple[str, str]] = deque(maxlen=prefetch_slots)  # (model, sample), newest last
         self._encoded: OrderedDict[tuple[str, str], EncodedSample] = OrderedDict()
-        # The history-free BEV of a sample: the temporal input of the next key frame (BEVFormer style).
-        self._plain_bev: OrderedDict[tuple[str, str], torch.Tensor] = OrderedDict()
+        # Per model, the encoder's history rule with its own LRU of the frames' history-free BEVs
+        # (the next key frame's temporal input); used by the worker thread only.
+        self._bev = {
+            name: KeyFrameBev(
+                vm.model.encode,
+                vm.model.encoder,
+                load_sample,
+                vm.image_hw,
+                vm.uses_history,
+                max_entries=2 * cache_entries,
+            )
+            for name, vm in models.models.items()
+        }
         self._cond = threading.Condition()
         self._closed = False
         self._thread = threading.Thread(target=self._loop, name="bevlm-worker", daemon=True)
@@ -117,7 +129,7 @@ class QaService:
 
     # -- public API (any thread) ----------------------------------------------------------------
 
-    def model(self, name: str) -> ViewerModel:
+    def model(self, name: str) -> LoadedBevLm:
         try:
             return self.models.models[name]
         except KeyError:
@@ -302,15 +314,7 @@ class QaService:
         vm = self.model(model_name)
         sample = self._load_sample(sample_token)
         with torch.no_grad():
-            batch = samples_to_batch([sample], vm.image_hw)
-            if vm.uses_history and sample.prev_token:
-                prev = self._load_sample(sample.prev_token)
-                prev_bev = self._plain(vm, prev)
-                bev = vm.model.encode(
-                    batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=ego_motion(prev, sample)
-                )
-            else:
-                bev = self._plain(vm, sample, batch)
+            bev = self._bev[model_name].features(sample)
             bev_tokens = vm.model.tokens(bev)  # (1, N, hidden)
             _report(progress, f"{model_name}: reading the BEV tokens…")
             prefix = vm.model.prefill(bev_tokens)
@@ -320,23 +324,6 @@ class QaService:
             while len(self._encoded) > self._cache_entries:
                 self._encoded.popitem(last=False)
         return encoded
-
-    def _plain(self, vm: ViewerModel, sample: Sample, batch=None) -> torch.Tensor:
-        """(1, C, rows, cols) BEV of ``sample`` without temporal history, cached."""
-        key = (vm.name, sample.token)
-        with self._cond:
-            hit = self._plain_bev.get(key)
-            if hit is not None:
-                self._plain_bev.move_to_end(key)
-                return hit
-        if batch is None:
-            batch = samples_to_batch([sample], vm.image_hw)
-        bev = vm.model.encode(batch)
-        with self._cond:
-            self._plain_bev[key] = bev
-            while len(self._plain_bev) > 2 * self._cache_entries:
-                self._plain_bev.popitem(last=False)
-        return bev
 
     def _answer(
         self,

@@ -19,7 +19,7 @@ import viser
 from app.chat import escape_markdown
 from app.heatmap import TURBO
 from app.overlays import box_color
-from model.data.geometry import BevGrid, matrix_to_quat, yaw_to_quat
+from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH, BevGrid, matrix_to_quat, yaw_to_quat
 from model.data.sample import Box3D, CameraView, Sample
 
 # Viser's image plane: pixel (u, v) of a W x H image drawn with (render_width, render_height) sits at
@@ -29,8 +29,6 @@ from model.data.sample import Box3D, CameraView, Sample
 # local +y -> ego −x, local +x -> ego −y, local +z -> ego −z (a proper rotation, det = +1).
 _R_EGO_FROM_BEV_IMAGE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
-EGO_LENGTH_M, EGO_WIDTH_M = 4.08, 1.85  # NeuroNCAP's ego footprint
-EGO_REAR_OVERHANG_M = 1.0  # the ego origin is the rear axle, about a metre ahead of the rear bumper
 MAX_LIDAR_POINTS = 60_000  # a nuScenes sweep has ~35k; more only slows the browser
 HEATMAP_HEIGHT_M = 0.03  # just above the ground grid, so the texture never z-fights with it
 
@@ -344,10 +342,11 @@ def _vertical_fov(camera: CameraView) -> float:
 
 def _ego_mesh() -> tuple[np.ndarray, np.ndarray]:
     """A simple car: body and cabin boxes, in the ego frame (origin at the rear axle on the ground)."""
-    body_x = EGO_LENGTH_M / 2 - EGO_REAR_OVERHANG_M
+    length, width = EGO_SIZE_LWH[:2]
+    body_x = EGO_CENTER_X  # the ego origin is the rear axle; the body is the collision footprint
     at = trimesh.transformations.translation_matrix
-    body = trimesh.creation.box(extents=(EGO_LENGTH_M, EGO_WIDTH_M, 0.9), transform=at((body_x, 0, 0.75)))
-    cabin_extents = (2.2, EGO_WIDTH_M - 0.15, 0.5)
+    body = trimesh.creation.box(extents=(length, width, 0.9), transform=at((body_x, 0, 0.75)))
+    cabin_extents = (2.2, width - 0.15, 0.5)
     cabin = trimesh.creation.box(extents=cabin_extents, transform=at((body_x - 0.3, 0, 1.45)))
     car = trimesh.util.concatenate([body, cabin])
     return np.asarray(car.vertices, dtype=np.float32), np.asarray(car.faces, dtype=np.uint32)

@@ -35,6 +35,7 @@ from app.models import BASELINE, DISTILLED, ModelSet, check_viewable
 from app.overlays import camera_mosaic, overlay_sample
 from app.qa import Method, Progress, QaAnswer, QaBusy, QaService
 from app.report import ModelAnswer, ReportEntry, build_report
+from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
 from model.data.geometry import BevGrid
 from model.data.nuscenes import NuScenes, SceneInfo
@@ -195,12 +196,13 @@ SHORT_ANSWER_WORDS = 4
 def judge_answer(prediction: str, truth: str) -> bool | None:
     """Normalised exact match for yes/no and short answers; None (no verdict) for longer ones.
 
-    A yes/no truth is matched by the prediction's first word, so "Yes, there is one." counts as yes."""
-    t, p = normalize_answer(truth), normalize_answer(prediction)
+    A yes/no truth is matched by reading the prediction as the evaluation does (``parse_yes_no``: its
+    first word, past emphasis and quotes), so "Yes, there is one." and "**Yes**" count as yes."""
+    t = normalize_answer(truth)
     if t in ("yes", "no"):
-        return (p.split() or [""])[0] == t
+        return parse_yes_no(prediction) == (t == "yes")
     if len(t.split()) <= SHORT_ANSWER_WORDS:
-        return p == t
+        return normalize_answer(prediction) == t
     return None
 
 
@@ -271,10 +273,6 @@ class Backend:
         """Read the split and the QA file (DataError naming the file on bad data)."""
         split = read_split(paths)
         return cls(split.dataset, split.drivelm, models, **kwargs)
-
-    @property
-    def banner(self) -> str | None:
-        return self.models.banner
 
     @property
     def num_layers(self) -> int:

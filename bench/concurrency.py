@@ -95,10 +95,7 @@ def main() -> None:
             t.join(timeout=JOIN_TIMEOUT_S)
         wall_s = time.perf_counter() - t1
         stuck = [t.name for t in threads if t.is_alive()]
-        models = {
-            n: ("trained: " if m.trained else "untrained: ") + m.source
-            for n, m in backend.models.models.items()
-        }
+        models = {n: str(m.source) for n, m in backend.models.models.items()}
     finally:
         backend.close()
     done = [s for s in stats if s is not None]
@@ -142,7 +139,6 @@ def _backend(dataroot: Path, llm_arg: str, waiting_line: int):
     from app.models import load_models
     from app.session import Backend
     from model.lm.llm import llm_spec_from_arg, load_llm
-    from model.train.config import ModelConfig
 
     if not dataroot.exists():
         from model.data.world.generate import ensure_demo
@@ -150,9 +146,7 @@ def _backend(dataroot: Path, llm_arg: str, waiting_line: int):
         ensure_demo(dataroot)
     paths = resolve_dataset(dataroot, None, None)
     llm = load_llm(llm_spec_from_arg(llm_arg))
-    models = load_models(
-        llm, {"baseline": DEFAULT_BASELINE, "distilled": DEFAULT_DISTILLED}, ModelConfig(llm=llm_arg)
-    )
+    models = load_models(llm, {"baseline": DEFAULT_BASELINE, "distilled": DEFAULT_DISTILLED})
     return Backend.open(paths, models, waiting_line=waiting_line)
 
 

@@ -36,15 +36,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from model.bev.history import FrozenBev  # noqa: E402
+from model.config import config_to_dict  # noqa: E402
+from model.data.split import TrainSplit  # noqa: E402
 from model.data.world.__main__ import main as generate_main  # noqa: E402
-from model.train.config import ValConfig, config_to_dict, preset  # noqa: E402
-from model.train.data import Slot, TrainSplit, total_steps  # noqa: E402
+from model.train.config import ValConfig, preset  # noqa: E402
+from model.train.data import Slot, total_steps  # noqa: E402
 from model.train.loop import DistContext  # noqa: E402
 from model.train.stages import (  # noqa: E402
     AlignStage,
     DetectStage,
     DistillStage,
-    FrozenBev,
     PlanStage,
     export_artifact,
     read_init,
@@ -113,7 +115,10 @@ def main() -> int:
         config, split, ctx, read_init(tmp / "detect", config, "align", ("encoder", "detection"))
     )
     llm_load_s = time.perf_counter() - t0
-    cache_s = time_cache(FrozenBev(align.encoder, split, config.model, ctx.device, True), split, args.samples)
+    frozen = FrozenBev(
+        align.encoder, split, config.model.encoder.image_hw, config.model.history, ctx.device, True
+    )
+    cache_s = time_cache(frozen, split, args.samples)
     align.bev.get(align.items[:n])  # timed on cached BEV, as every epoch after the first runs
     timings["align"] = {"per_sample_s": time_samples(align, list(range(n)))}
     t0 = time.perf_counter()

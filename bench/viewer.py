@@ -58,10 +58,7 @@ def main() -> None:
         result = {
             "dataroot": str(args.dataroot),
             "llm": backend.models.llm.name,
-            "models": {
-                n: ("trained: " if m.trained else "untrained: ") + m.source
-                for n, m in backend.models.models.items()
-            },
+            "models": {n: str(m.source) for n, m in backend.models.models.items()},
             "bev_tokens": next(iter(backend.models.models.values())).model.num_bev_tokens,
             "threads": args.threads,
             "startup_s": round(load_s, 2),
@@ -83,7 +80,6 @@ def _backend(args):
     from app.models import load_models
     from app.session import Backend
     from model.lm.llm import llm_spec_from_arg, load_llm
-    from model.train.config import ModelConfig
 
     t0 = time.perf_counter()
     if not args.dataroot.exists():
@@ -96,7 +92,7 @@ def _backend(args):
         "baseline": REPO / "checkpoints" / "baseline",
         "distilled": REPO / "checkpoints" / "distilled",
     }
-    models = load_models(llm, checkpoints, ModelConfig(llm=args.llm))
+    models = load_models(llm, checkpoints)  # a missing checkpoint stops the bench (ModelLoadError)
     backend = Backend.open(paths, models)
     return backend, time.perf_counter() - t0
 

@@ -1,4 +1,4 @@
-"""The real page in a real browser: Debian's Chromium driven by Playwright (NOTES §4) against an
+"""The real page in a real browser: Debian's Chromium driven by Playwright against an
 in-process viser server with the tiny backend. Opens the page, waits for the scene, types a question,
 clicks Ask, waits for the answer, saves ``artifacts/browser.png``, and fails on JavaScript errors."""
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from model.assemble import load_planner
 from model.bev.encoder import BevEncoder
 from model.bev.planner import Command, PlannerConfig
 from model.data.geometry import make_transform, rot_z
@@ -30,7 +31,7 @@ from model.eval.closed_loop import (
     evaluate_closed_loop,
     rollout,
 )
-from model.eval.open_loop import boxes_in_frame, evaluate_open_loop, load_planning_model
+from model.eval.open_loop import boxes_in_frame, evaluate_open_loop
 from model.eval.planning import HORIZONS_S
 from model.lm.checkpoint import CheckpointError, save_checkpoint
 from model.train.config import tiny_preset
@@ -188,7 +189,7 @@ def test_config_checks_rates_and_lists_every_run():
 
 @needs_baseline
 def test_baseline_checkpoint_drives_a_short_run():
-    driver = CheckpointDriver(load_planning_model(BASELINE))
+    driver = CheckpointDriver(load_planner(BASELINE))
     scene = build_scenario(StationaryObstacle(0), 0)
     out = rollout(driver, scene, ClosedLoopConfig(seeds=(0,), variants_per_type=1, duration_s=1.0))
     assert out.plans_ego.shape == (2, 6, 2) and np.isfinite(out.plans_ego).all()
@@ -204,7 +205,7 @@ def test_baseline_checkpoint_drives_a_short_run():
 def test_a_checkpoint_without_a_planner_is_refused_by_name(tmp_path):
     save_checkpoint(tmp_path / "ckpt", {"encoder": BevEncoder(tiny_preset().model.encoder)})
     with pytest.raises(CheckpointError, match=r"ckpt: a planning evaluation needs .* lacks \['planner'\]"):
-        load_planning_model(tmp_path / "ckpt")
+        load_planner(tmp_path / "ckpt")
 
 
 @needs_baseline

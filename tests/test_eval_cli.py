@@ -11,10 +11,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from app.models import load_models, tiny_model_config
+from model.assemble import build_bevlm, load_bevlm
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, iter_qa, load_drivelm
+from model.data.split import TrainSplit
 from model.eval.__main__ import main
 from model.eval.language import load_drivelm_predictions
+from model.eval.options import Caps
 from model.eval.planning import SCENARIO_TYPES, ClosedLoopRun, summarize_over_seeds
 from model.eval.qa_eval import (
     BevStore,
@@ -26,30 +28,24 @@ from model.eval.qa_eval import (
     select_open_ended,
     stratified_sample,
 )
-from model.eval.run import (
-    Caps,
+from model.eval.results_json import numbers
+from model.eval.rows import downsampling_rows, ego3d_rows, existence_rows, table4_rows, vqa_rows
+from model.eval.run import EvalError, checkpoint_problem, write_results
+from model.eval.sections import (
     ClosedLoopSection,
     DriveLMSection,
     Ego3DSection,
-    EvalError,
     ExistenceSection,
     LanguageSection,
     OpenLoopSection,
     QaResult,
     QaSelection,
     Sections,
-    checkpoint_problem,
-    downsampling_rows,
-    ego3d_rows,
-    existence_rows,
-    numbers,
-    table4_rows,
-    vqa_rows,
-    write_results,
 )
 from model.eval.tables import PAPER_CLAIMS, check_claims
+from model.lm.checkpoint import save_checkpoint
 from model.lm.llm import TinySpec, load_llm
-from model.train.data import TrainSplit
+from model.train.config import tiny_preset
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "checkpoints"
@@ -328,6 +324,10 @@ def test_write_results_is_all_or_nothing(tmp_path):
     (other / "notes.txt").write_text("mine")
     with pytest.raises(EvalError, match="refusing"):
         write_results(other, first)
+    empty = tmp_path / "empty"  # an empty folder is safe to fill
+    empty.mkdir()
+    write_results(empty, first)
+    assert (empty / "tables.md").read_text() == "one"
 
 
 def _empty_sections() -> Sections:
@@ -398,7 +398,12 @@ def test_answer_queries_prefills_once_per_sample_and_matches_direct_answers(tmp_
     assert generate_main([*args, "--workers", "1", "--quiet"]) == 0
     split = TrainSplit(root)
     llm = load_llm(TinySpec())
-    vm = load_models(llm, {"m": root / "no-checkpoint"}, tiny_model_config()).models["m"]
+    config = tiny_preset().model
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        saved = build_bevlm(config, llm)
+    save_checkpoint(root / "ckpt", saved.trainable_modules(), config={"model": config}, llm=llm)
+    vm = load_bevlm("m", root / "ckpt", llm)
     calls: list[int] = []
     real_prefill = vm.model.prefill
 

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, iter_qa
 from model.data.ego3d import Ego3DItem, format_options
-from model.data.geometry import make_transform, rot_z
+from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH, make_transform, rot_z
 from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES, Box3D, CameraView, DataError, Sample
 from model.data.world.questions import QUESTION_STATUSES, existence_question, make_drivelm_scene
@@ -33,7 +34,7 @@ from model.eval.language import (
     load_drivelm_predictions,
     save_drivelm_predictions,
 )
-from model.eval.metrics import binary_scores, existence_report, parse_yes_no
+from model.eval.metrics import binary_scores, existence_report
 from model.eval.planning import (
     ClosedLoopRun,
     OrientedBoxes,
@@ -46,7 +47,7 @@ from model.eval.planning import (
     summarize_over_seeds,
     summarize_runs,
 )
-from model.eval.run import unparsed_majority
+from model.eval.rows import unparsed_majority
 from model.eval.tables import (
     PAPER_TABLE1,
     Row,
@@ -453,9 +454,10 @@ def _box(x: float, y: float, yaw: float, length: float = 2.0, width: float = 2.0
 
 
 def test_collision_on_rotated_rectangles_and_a_near_miss():
-    # One waypoint 5 m ahead: the ego footprint is centred at x = 5 + 1.29, half sizes (2.04, 0.925).
+    # One waypoint 5 m ahead: the ego footprint is centred at x = 5 + EGO_CENTER_X, half sizes (2.04, 0.925).
     plan = np.array([[5.0, 0.0]])
-    cx, half_w, corner_x = 6.29, 0.925, 6.29 + 2.04
+    cx, half_w = 5.0 + EGO_CENTER_X, EGO_SIZE_LWH[1] / 2
+    corner_x = cx + EGO_SIZE_LWH[0] / 2
     r = math.sqrt(2)  # a 2 x 2 m square turned 45° reaches sqrt(2) from its centre
     assert plan_collisions(plan, [_box(cx, half_w + r - 0.1, math.pi / 4)])[0]  # a corner pokes in
     assert not plan_collisions(plan, [_box(cx, half_w + r + 0.05, math.pi / 4)])[0]
@@ -469,7 +471,7 @@ def test_collision_follows_the_heading_of_the_path():
     # Driving left along +y: the footprint turns with the path, so a box beside the straight-ahead
     # footprint but on the turned one is hit.
     plan = np.array([[0.0, 1.0], [0.0, 3.0]])
-    box = _box(0.0, 3.0 + 1.29, 0.0, length=1.0, width=1.0)
+    box = _box(0.0, 3.0 + EGO_CENTER_X, 0.0, length=1.0, width=1.0)
     assert plan_collisions(plan, [OrientedBoxes.empty(), box]).tolist() == [False, True]
     rates_at, rates_avg = collision_rates(np.array([[False, True, False, False, False, True], [False] * 6]))
     assert rates_at == {1: 0.5, 2: 0.0, 3: 0.5} and rates_avg[1] == pytest.approx(0.25)

@@ -177,28 +177,66 @@ def _as_nobody() -> list[str] | None:
     return None if setpriv is None else [setpriv, "--reuid=65534", "--regid=65534", "--clear-groups"]
 
 
+# What serve.py imports before it checks the dataroot, copied for a user who may not read the checkout.
+SERVE_SOURCES = ("serve.py", "app", "model")
+
+
+def _interpreter_for(prefix: list[str], env: dict[str, str], cwd: Path) -> str | None:
+    """This Python, or the one its venv was made from, if ``prefix``'s user can start it and import serve.
+
+    A venv inside a checkout only root can read cannot be started by another user; the base interpreter
+    can still run serve.py up to the dataroot check, which needs the standard library only."""
+    base = getattr(sys, "_base_executable", sys.executable)
+    for candidate in dict.fromkeys([sys.executable, base]):
+        try:
+            probe = subprocess.run(
+                [*prefix, candidate, "-c", "import serve"], cwd=cwd, env=env, capture_output=True, timeout=60
+            )
+        except OSError:  # not executable for that user
+            continue
+        if probe.returncode == 0:
+            return candidate
+    return None
+
+
 def test_unreadable_dataroot_refuses_to_start(split):
     prefix = _as_nobody()
     if prefix is None:
         pytest.skip("running as root without setpriv: chmod 000 does not stop root from reading")
     # Under /tmp (world-traversable) rather than pytest's private temp folder, so that the unprivileged
-    # user reaches the dataroot and finds it locked.
+    # user reaches the dataroot and finds it locked. The sources go there too: the checkout itself may
+    # sit in a folder only root can read (a clone under mktemp -d).
     base = Path(tempfile.mkdtemp(prefix="bevlm-unreadable-"))
+    locked = base / "dataroot"
     try:
         os.chmod(base, 0o755)
-        locked = base / "dataroot"
+        code = base / "code"
+        code.mkdir()
+        for name in SERVE_SOURCES:
+            source = REPO / name
+            if source.is_dir():
+                shutil.copytree(source, code / name, ignore=shutil.ignore_patterns("__pycache__"))
+            else:
+                shutil.copy2(source, code / name)
+        for path in code.rglob("*"):  # a checkout cloned under umask 077 would copy as owner-only
+            path.chmod(0o755 if path.is_dir() else 0o644)
+        env = {**_env(), "PYTHONPATH": str(code), "PYTHONDONTWRITEBYTECODE": "1", "HOME": str(base)}
+        python = _interpreter_for(prefix, env, base)
+        if python is None:
+            pytest.skip(f"the unprivileged user can start neither {sys.executable} nor its base interpreter")
         shutil.copytree(split.paths.dataroot, locked)
         os.chmod(locked, 0)
         proc = subprocess.run(
-            [*prefix, sys.executable, str(REPO / "serve.py"), "--dataroot", str(locked), "--llm", "tiny"],
+            [*prefix, python, str(code / "serve.py"), "--dataroot", str(locked), "--llm", "tiny"],
             cwd=base,
-            env={**_env(), "PYTHONDONTWRITEBYTECODE": "1", "HOME": str(base)},
+            env=env,
             capture_output=True,
             text=True,
             timeout=120,
         )
     finally:
-        os.chmod(base / "dataroot", 0o755)
+        if locked.exists():
+            os.chmod(locked, 0o755)
         shutil.rmtree(base)
     err = proc.stderr.splitlines()
     assert_one_line(proc.returncode, err, "--dataroot", "not readable", "permissions")
@@ -316,8 +354,8 @@ def test_training_killed_at_random_moments_resumes_to_the_same_weights(world_spl
             later = after(step_delay)
             return lambda: len(metric_steps(out)) >= k_step and later()
         if name == "checkpoint-write":  # inside a checkpoint write (its temp folder), after a random step
-            return lambda: len(metric_steps(out)) >= k_write and has_entry(out / STATE_DIR, ".tmp-")
-        return lambda: has_entry(out, ".export-")  # inside the export of the final artifact
+            return lambda: len(metric_steps(out)) >= k_write and has_entry(out / STATE_DIR, ".step-")
+        return lambda: has_entry(out, ".export.tmp-")  # inside the export of the final artifact
 
     trials = []
     for name in ("step", "checkpoint-write", "export"):
@@ -336,9 +374,9 @@ def test_training_killed_at_random_moments_resumes_to_the_same_weights(world_spl
         name, out = trial.name, trial.out
         assert trial.killed, f"{name}: the run ended before its moment came"
         if name == "checkpoint-write":
-            assert has_entry(out / STATE_DIR, ".tmp-")  # the torn write is really there
+            assert has_entry(out / STATE_DIR, ".step-")  # the torn write is really there
         if name == "export":
-            assert has_entry(out, ".export-")
+            assert has_entry(out, ".export.tmp-")
         assert train_main([*train_args(world_split, out, config), "--resume"]) == 0, name
         capsys.readouterr()
         assert metric_steps(out) == list(range(1, STEPS + 1)), (name, metric_steps(out))  # none lost or twice

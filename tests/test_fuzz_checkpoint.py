@@ -31,7 +31,8 @@ from safetensors.torch import load_file, save
 from test_fuzz_data import tree_digest
 from torch import nn
 
-from app.models import BASELINE, ModelLoadError, build_bevlm, load_models, tiny_model_config
+from app.models import BASELINE, load_models
+from model.assemble import ModelLoadError, build_bevlm
 from model.lm.checkpoint import (
     CONFIG_FILE,
     FORMAT,
@@ -42,6 +43,7 @@ from model.lm.checkpoint import (
     save_checkpoint,
 )
 from model.lm.llm import LoadedLlm, TinySpec, load_llm
+from model.train.config import tiny_preset
 
 REPO = Path(__file__).resolve().parents[1]
 MODULE_NAMES = ("encoder", "head")
@@ -448,7 +450,7 @@ class ViewerCkpt:
 @pytest.fixture(scope="module")
 def viewer_ckpt(tmp_path_factory: pytest.TempPathFactory) -> ViewerCkpt:
     llm = load_llm(TinySpec())
-    config = tiny_model_config()
+    config = tiny_preset().model
     torch.manual_seed(3)
     model = build_bevlm(config, llm)
     root = tmp_path_factory.mktemp("viewer_checkpoint")
@@ -463,12 +465,12 @@ def viewer_ckpt(tmp_path_factory: pytest.TempPathFactory) -> ViewerCkpt:
 def try_viewer_load(viewer_ckpt: ViewerCkpt) -> ModelLoadError | None:
     on_disk = tree_digest(viewer_ckpt.work)
     try:
-        models = load_models(viewer_ckpt.llm, {BASELINE: viewer_ckpt.work}, tiny_model_config())
+        models = load_models(viewer_ckpt.llm, {BASELINE: viewer_ckpt.work})
     except ModelLoadError as e:
         assert f"{viewer_ckpt.work}" in str(e), e
         error = e
     else:
-        assert models.models[BASELINE].trained
+        assert models.models[BASELINE].source == viewer_ckpt.work
         error = None
     assert tree_digest(viewer_ckpt.work) == on_disk
     if currently_in_test_context():

@@ -9,10 +9,14 @@ import pytest
 
 from model.data.geometry import (
     BOX_EDGES,
+    EGO_CENTER_X,
+    EGO_SIZE_LWH,
     BevGrid,
     ViewSectors,
     box_corners,
     camera_yaw_in_ego,
+    ego_footprints,
+    footprints,
     horizontal_fov,
     in_bev_range,
     invert_transform,
@@ -22,6 +26,7 @@ from model.data.geometry import (
     project_points,
     quat_to_matrix,
     quat_to_yaw,
+    rectangles_overlap,
     rot_z,
     transform_points,
     yaw_to_quat,
@@ -309,3 +314,65 @@ def test_in_bev_range() -> None:
     assert not in_bev_range(51.3, 0.0)
     assert not in_bev_range(0.0, -60.0)
     assert in_bev_range(20.0, 25.0, limit=30.0) and not in_bev_range(31.0, 0.0, limit=30.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Footprints and the overlap test
+
+
+def test_footprints_corners_and_the_ego_footprint() -> None:
+    corners = footprints(np.array([1.0, 2.0]), math.pi / 2, 4.0, 2.0)  # heading +y
+    np.testing.assert_allclose(corners, [[2.0, 0.0], [2.0, 4.0], [0.0, 4.0], [0.0, 0.0]], atol=1e-12)
+    length, width, _ = EGO_SIZE_LWH
+    ego = ego_footprints(np.zeros(2), 0.0)  # rear axle at the origin, heading +x
+    np.testing.assert_allclose(ego.min(axis=0), [EGO_CENTER_X - length / 2, -width / 2], atol=1e-12)
+    np.testing.assert_allclose(ego.max(axis=0), [EGO_CENTER_X + length / 2, width / 2], atol=1e-12)
+    grown = ego_footprints(np.zeros((3, 2)), np.zeros(3), margin=0.5)  # batches, grown on every side
+    assert grown.shape == (3, 4, 2)
+    np.testing.assert_allclose(grown[0].max(axis=0) - ego.max(axis=0), [0.5, 0.5], atol=1e-12)
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+
+def _convex_polygons_overlap(p: np.ndarray, q: np.ndarray) -> bool:
+    """Brute force for counter-clockwise convex polygons: some pair of edges cross, or a corner of one
+    lies inside the other."""
+    for i in range(len(p)):
+        a, b = p[i], p[(i + 1) % len(p)]
+        for j in range(len(q)):
+            c, d = q[j], q[(j + 1) % len(q)]
+            if _cross(a, b, c) * _cross(a, b, d) < 0 and _cross(c, d, a) * _cross(c, d, b) < 0:
+                return True
+
+    def inside(point: np.ndarray, poly: np.ndarray) -> bool:
+        return all(_cross(poly[k], poly[(k + 1) % len(poly)], point) > 0 for k in range(len(poly)))
+
+    return inside(q[0], p) or inside(p[0], q)
+
+
+def test_rectangles_overlap_agrees_with_brute_force() -> None:
+    rng = np.random.default_rng(RNG_SEED)
+    n = 3000
+    a = footprints(rng.uniform(-1, 1, (n, 2)), rng.uniform(-np.pi, np.pi, n), *rng.uniform(0.2, 5.0, (2, n)))
+    b = footprints(rng.uniform(-4, 4, (n, 2)), rng.uniform(-np.pi, np.pi, n), *rng.uniform(0.2, 5.0, (2, n)))
+    got = rectangles_overlap(a, b)  # (n,)
+    expected = np.array([_convex_polygons_overlap(a[k], b[k]) for k in range(n)])
+    assert 0.2 < expected.mean() < 0.8  # both outcomes are well represented
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(rectangles_overlap(b, a), expected)  # symmetric
+    # Broadcasting: one rectangle against all of them, and all against all.
+    np.testing.assert_array_equal(rectangles_overlap(a[0], b), [_convex_polygons_overlap(a[0], q) for q in b])
+    pairwise = rectangles_overlap(a[:20, None], b[None, :30])
+    assert pairwise.shape == (20, 30)
+    assert pairwise.tolist() == [[_convex_polygons_overlap(p, q) for q in b[:30]] for p in a[:20]]
+
+
+def test_rectangles_that_only_touch_do_not_overlap() -> None:
+    unit = footprints(np.zeros(2), 0.0, 2.0, 2.0)
+    assert not rectangles_overlap(unit, footprints(np.array([2.0, 0.0]), 0.0, 2.0, 2.0))
+    assert rectangles_overlap(unit, footprints(np.array([1.999, 0.0]), 0.0, 2.0, 2.0))
+    # Axis-aligned hulls overlap, the rectangles do not (only SAT's rotated axes see the gap).
+    diamond = footprints(np.array([2.3, 2.3]), math.pi / 4, 2.0, 2.0)
+    assert not rectangles_overlap(unit, diamond)

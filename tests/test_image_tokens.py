@@ -12,21 +12,23 @@ import torch
 from safetensors.torch import load_file
 
 from app.config import resolve_dataset
-from app.models import BASELINE, DISTILLED, ModelLoadError, build_bevlm, check_viewable, load_models
+from app.models import BASELINE, DISTILLED, check_viewable, load_models
 from app.session import Backend
+from model.assemble import ModelLoadError, build_bevlm
 from model.bev.backbone import BackboneConfig, ImageBackbone
 from model.bev.encoder import BevEncoder
+from model.bev.history import FrozenBev
 from model.bev.image_tokens import ImageTokenConfig, ImageTokenizer
 from model.bev.inputs import samples_to_batch
+from model.config import ModelConfig, apply_overrides, config_to_dict
 from model.data.sample import CAMERA_NAMES
+from model.data.split import TrainSplit
 from model.data.world.__main__ import main as generate_main
 from model.lm.checkpoint import read_checkpoint_info, save_checkpoint
 from model.lm.llm import TinySpec, load_llm
 from model.lm.projector import TokenSource
 from model.train.__main__ import main as train_main
-from model.train.config import ModelConfig, apply_overrides, config_to_dict, load_config, tiny_preset
-from model.train.data import TrainSplit
-from model.train.stages import FrozenBev
+from model.train.config import load_config, tiny_preset
 
 REPO = Path(__file__).resolve().parents[1]
 # Tiny preset at 64x128 input: the coarsest FPN level (stride 32) is 2x4 per camera, pooled to 1x2.
@@ -153,7 +155,15 @@ def test_frozen_cache_keeps_image_features_per_sample(split_dir) -> None:
     config = apply_overrides(tiny_preset().model, IMAGE_MODEL, "x")
     split = TrainSplit(split_dir, tiny_preset().data)
     encoder = BevEncoder(config.encoder)
-    cache = FrozenBev(encoder, split, config, torch.device("cpu"), cache=True, source=TokenSource.IMAGE)
+    cache = FrozenBev(
+        encoder,
+        split,
+        config.encoder.image_hw,
+        config.history,
+        torch.device("cpu"),
+        cache=True,
+        image_tokens=True,
+    )
     first = cache.get(split.items[:2])
     assert first.shape == (2, 6, 16, 2, 4)
     assert torch.equal(cache.get(split.items[1:2])[0], first[1])  # served from the cache
@@ -177,9 +187,9 @@ def test_align_on_image_tokens_learns_with_the_encoder_frozen(aligned) -> None:
 
 def test_image_checkpoint_loads_in_the_app_and_answers(aligned, split_dir, llm) -> None:
     _, out = aligned
-    models = load_models(llm, {BASELINE: out}, tiny_preset().model)
+    models = load_models(llm, {BASELINE: out})
     vm = models.models[BASELINE]
-    assert vm.trained and vm.config.tokens is TokenSource.IMAGE and not vm.uses_history
+    assert vm.config.tokens is TokenSource.IMAGE and not vm.uses_history
     saved = read_checkpoint_info(out)
     assert saved.llm is not None
     weights = load_file(out / "model.safetensors")
@@ -213,7 +223,7 @@ def test_bev_checkpoint_configs_still_load_as_bev(llm, tmp_path) -> None:
     torch.manual_seed(3)
     model = build_bevlm(config, llm)
     save_checkpoint(tmp_path / "old", model.trainable_modules(), config={"model": saved}, llm=llm)
-    models = load_models(llm, {DISTILLED: tmp_path / "old"}, config)
+    models = load_models(llm, {DISTILLED: tmp_path / "old"})
     vm = models.models[DISTILLED]
     assert vm.config.tokens is TokenSource.BEV and vm.has_bev_tokens and vm.model.downsampler is not None
     assert vm.model.num_bev_tokens == 16

@@ -16,19 +16,20 @@ from pathlib import Path
 import pytest
 import torch
 
-from model.bev.encoder import BevEncoder
+from model.assemble import build_bevlm
+from model.bev.history import eval_mode
 from model.bev.inputs import CameraBatch, samples_to_batch
+from model.config import ModelConfig
 from model.data.drivelm import iter_qa, load_drivelm
 from model.data.nuscenes import NuScenes
 from model.data.sample import Sample
+from model.data.split import find_drivelm, find_version
 from model.data.world.__main__ import main as generate_main
 from model.eval.existence import parse_existence_question
 from model.lm.bevlm import BevLM
 from model.lm.llm import LoadedLlm, TinySpec, load_llm
-from model.train.config import ModelConfig, OptimConfig, tiny_preset
-from model.train.data import find_drivelm, find_version
+from model.train.config import OptimConfig, tiny_preset
 from model.train.loop import lr_factor
-from model.train.stages import bevlm_config, eval_mode
 
 YES, NO = "Yes.", "No."
 PER_ANSWER = 4  # questions answered "Yes." and as many answered "No."
@@ -119,7 +120,7 @@ def model_config() -> ModelConfig:
 def make_model(llm: LoadedLlm) -> BevLM:
     torch.manual_seed(SEED)
     config = model_config()
-    return BevLM(BevEncoder(config.encoder), llm, bevlm_config(config))
+    return build_bevlm(config, llm)
 
 
 def camera_batch(handful: Handful) -> CameraBatch:

@@ -1,5 +1,5 @@
 """The GUI in process: a viser server on port 0 with the tiny backend; widgets are driven by setting
-``handle.value`` (which runs their callbacks at once, NOTES §3) and the effects are awaited."""
+``handle.value`` (which runs their callbacks at once) and the effects are awaited."""
 
 from __future__ import annotations
 
@@ -50,7 +50,6 @@ def test_widgets_exist_and_show_the_first_sample(ui, backend):
     assert ui.model_dropdown.options == ("distilled", "baseline", "both")
     assert ui.method_dropdown.options == ("mean", "rollout", "relevancy")
     assert len(ui.drivelm_dropdown.options) == 4  # placeholder + three questions
-    assert ui.banner.visible and "untrained weights" in ui.banner.content
     mosaic = ui.mosaic.image
     assert mosaic.shape == (2 * 90 + 4, 3 * 160 + 8, 3)
     assert ui.scene_view.boxes.visible and len(ui.scene_view.shown_boxes) == 3

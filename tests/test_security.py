@@ -19,12 +19,14 @@ from test_session import YES_NO_Q, TinySplit, make_backend, write_tiny_checkpoin
 
 import serve
 from app.config import DEFAULT_HOST, ServeConfig, is_loopback, resolve_dataset
-from app.models import BASELINE, DISTILLED, ModelLoadError, build_bevlm, load_models, tiny_model_config
+from app.models import BASELINE, DISTILLED, load_models
 from app.session import Backend, SessionError, read_split
+from model.assemble import ModelLoadError, build_bevlm
 from model.data.drivelm import load_drivelm
 from model.data.sample import DataError
 from model.lm.checkpoint import save_checkpoint
 from model.lm.llm import TinySpec, load_llm
+from model.train.config import tiny_preset
 
 REPO = Path(__file__).resolve().parents[1]
 EVIL_SCENE = '<script>alert("scene")</script>[x](javascript:alert(1))'
@@ -228,7 +230,7 @@ def test_injected_scene_text_and_ground_truth_are_escaped(evil_backend, evil_spl
 
 
 def test_checkpoints_load_as_safetensors_only(llm, tmp_path, monkeypatch):
-    config = tiny_model_config()
+    config = tiny_preset().model
     torch.manual_seed(3)
     saved = build_bevlm(config, llm)
     good = save_checkpoint(tmp_path / "good", saved.trainable_modules(), config={"model": config}, llm=llm)
@@ -237,19 +239,19 @@ def test_checkpoints_load_as_safetensors_only(llm, tmp_path, monkeypatch):
         raise AssertionError("torch.load was called")
 
     monkeypatch.setattr(torch, "load", no_unpickling)
-    models = load_models(llm, {BASELINE: good}, config, frozenset({BASELINE}))
+    models = load_models(llm, {BASELINE: good})
     assert torch.equal(models.models[BASELINE].model.projector.fc1.weight, saved.projector.fc1.weight)
 
     pickled = tmp_path / "model.pt"
     pickled.write_bytes(b"\x80\x04K\x01.")  # a pickle: never opened
     with pytest.raises(ModelLoadError, match="never pickled files"):
-        load_models(llm, {DISTILLED: pickled}, config, frozenset({DISTILLED}))
+        load_models(llm, {DISTILLED: pickled})
     swapped = tmp_path / "swapped"
     swapped.mkdir()
     (swapped / "config.json").write_text((good / "config.json").read_text())
     (swapped / "model.pt").write_bytes(b"\x80\x04K\x01.")
     with pytest.raises(ModelLoadError, match="model.safetensors is missing"):
-        load_models(llm, {DISTILLED: swapped}, config, frozenset({DISTILLED}))
+        load_models(llm, {DISTILLED: swapped})
 
 
 UNSAFE_CALLS = {"eval", "exec", "compile", "__import__"}

@@ -18,15 +18,7 @@ import pytest
 import torch
 
 from app.config import DatasetPaths, resolve_dataset
-from app.models import (
-    BASELINE,
-    DISTILLED,
-    UNTRAINED_BANNER,
-    ModelLoadError,
-    build_bevlm,
-    load_models,
-    tiny_model_config,
-)
+from app.models import BASELINE, DISTILLED, ModelLoadError, load_models
 from app.qa import Method, QaBusy
 from app.session import (
     Backend,
@@ -39,12 +31,14 @@ from app.session import (
     judge_answer,
     normalize_answer,
 )
+from model.assemble import build_bevlm
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, save_drivelm
 from model.data.geometry import make_transform, rot_z, transform_points
 from model.data.nuscenes import NuScenesBuilder
 from model.data.rig import make_rig
 from model.lm.checkpoint import save_checkpoint
 from model.lm.llm import TinySpec, load_llm
+from model.train.config import tiny_preset
 
 VERSION = "v1.0-viewertest"
 SCALE = 0.1  # 160 x 90 images
@@ -60,12 +54,12 @@ class TinySplit:
     samples: list[list[str]]  # per scene, in time order
 
 
-def write_tiny_checkpoint(out: Path) -> Path:
+def write_tiny_checkpoint(out: Path, seed: int = 0) -> Path:
     """A seeded-random checkpoint the tiny LLM (what ``--llm tiny`` loads) can serve."""
     llm = load_llm(TinySpec())
-    config = tiny_model_config()
+    config = tiny_preset().model
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
+        torch.manual_seed(seed)
         model = build_bevlm(config, llm)
     return save_checkpoint(out, model.trainable_modules(), config={"model": config}, llm=llm)
 
@@ -136,8 +130,12 @@ def make_backend(
 ) -> Backend:
     llm = llm if llm is not None else load_llm(TinySpec())
     root = split.paths.dataroot
-    dirs = checkpoints or {BASELINE: root / "no-baseline", DISTILLED: root / "no-distilled"}
-    models = load_models(llm, dirs, tiny_model_config())
+    if checkpoints is None:  # two seeds, so that the compare view is not trivially all zeros
+        checkpoints = {}
+        for seed, name in enumerate((BASELINE, DISTILLED)):
+            directory = root.parent / f"{root.name}-ckpt-{name}"  # beside the split, not in it
+            checkpoints[name] = directory if directory.exists() else write_tiny_checkpoint(directory, seed)
+    models = load_models(llm, checkpoints)
     return Backend.open(
         split.paths, models, queue_size=queue_size, max_new_tokens=6, waiting_line=waiting_line
     )
@@ -176,33 +174,29 @@ def test_dataset_is_found_and_bad_paths_are_named(split, tmp_path):
         resolve_dataset(split.paths.dataroot, None, tmp_path / "missing.json")
 
 
-def test_untrained_models_share_one_llm_and_say_so(backend):
+def test_two_checkpoints_share_one_llm(backend):
     models = backend.models.models
     assert list(models) == [BASELINE, DISTILLED]
     assert models[BASELINE].model.llm is models[DISTILLED].model.llm  # one frozen LLM in memory
-    assert not models[BASELINE].trained and not models[DISTILLED].trained
-    assert UNTRAINED_BANNER in (backend.banner or "")
-    assert len(backend.models.warnings) == 2 and all("does not exist" in w for w in backend.models.warnings)
-    # Seeded: the two fallbacks differ from each other (else the compare view would be all zeros).
+    # Two seeds: the two models differ from each other (else the compare view would be all zeros).
     p_base = models[BASELINE].model.projector.fc1.weight
     p_dist = models[DISTILLED].model.projector.fc1.weight
     assert not torch.equal(p_base, p_dist)
 
 
 def test_checkpoints_load_and_bad_ones_are_refused(split, llm, tmp_path):
-    config = tiny_model_config()
+    config = tiny_preset().model
     torch.manual_seed(5)
     trained = build_bevlm(config, llm)
     save_checkpoint(tmp_path / "ckpt", trained.trainable_modules(), config={"model": config}, llm=llm)
-    models = load_models(llm, {BASELINE: tmp_path / "ckpt", DISTILLED: tmp_path / "none"}, config)
-    assert models.models[BASELINE].trained and not models.models[DISTILLED].trained
+    models = load_models(llm, {BASELINE: tmp_path / "ckpt"})
     assert torch.equal(models.models[BASELINE].model.projector.fc1.weight, trained.projector.fc1.weight)
-    assert models.banner is not None and models.banner.startswith(DISTILLED)
+    # A missing checkpoint is refused, never replaced by random weights.
     with pytest.raises(ModelLoadError, match="--distilled .*no such checkpoint"):
-        load_models(llm, {DISTILLED: tmp_path / "typo"}, config, required=frozenset({DISTILLED}))
+        load_models(llm, {BASELINE: tmp_path / "ckpt", DISTILLED: tmp_path / "typo"})
     other = load_llm(TinySpec(seed=1))
     with pytest.raises(ModelLoadError, match="--baseline .*trained with LLM"):
-        load_models(other, {BASELINE: tmp_path / "ckpt"}, config)
+        load_models(other, {BASELINE: tmp_path / "ckpt"})
 
 
 def test_open_scene_and_switch_samples(backend, split):
@@ -508,17 +502,13 @@ def test_normalize_answer_keeps_decimals():
 
 @pytest.mark.slow
 def test_default_path_smollm2_and_shipped_checkpoints(split):
-    """The real default: SmolLM2 and checkpoints/{baseline,distilled} (random weights with a banner
-    while training has not produced them), one question to both models, once."""
+    """The real default: SmolLM2 and the shipped checkpoints/{baseline,distilled}, one question to both
+    models, once."""
     from app.config import DEFAULT_BASELINE, DEFAULT_DISTILLED
     from model.lm.llm import SmolLM2Spec
-    from model.train.config import ModelConfig
 
     llm = load_llm(SmolLM2Spec())
-    dirs = {BASELINE: DEFAULT_BASELINE, DISTILLED: DEFAULT_DISTILLED}
-    models = load_models(llm, dirs, ModelConfig())
-    for name, directory in dirs.items():
-        assert models.models[name].trained == directory.exists()
+    models = load_models(llm, {BASELINE: DEFAULT_BASELINE, DISTILLED: DEFAULT_DISTILLED})
     backend = Backend.open(split.paths, models, max_new_tokens=8)
     try:
         session = backend.new_session()

@@ -18,19 +18,12 @@ import torch
 from safetensors.torch import load_file
 
 from model.bev.planner import Command, driving_command, future_waypoints
+from model.config import ConfigError, apply_overrides, config_to_dict
 from model.data.geometry import make_transform, rot_z
 from model.data.world.__main__ import main as generate_main
 from model.lm.checkpoint import read_checkpoint_info
 from model.train.__main__ import main as train_main
-from model.train.config import (
-    ConfigError,
-    OptimConfig,
-    TrainConfig,
-    apply_overrides,
-    config_to_dict,
-    load_config,
-    tiny_preset,
-)
+from model.train.config import OptimConfig, TrainConfig, load_config, tiny_preset
 from model.train.loop import STATE_DIR, checkpoint_dirs, lr_factor
 
 REPO = Path(__file__).resolve().parents[1]

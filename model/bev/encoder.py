@@ -1,7 +1,7 @@
 """BEVFormer's encoder in pure PyTorch: BEV queries that look into six cameras (spatial cross-attention)
 and into the previous key frame's BEV (temporal self-attention), both with deformable attention.
 
-Structure and details follow the public BEVFormer code (NOTES §7): post-norm layers of
+Structure and details follow the public BEVFormer code: post-norm layers of
 TSA -> norm -> SCA -> norm -> FFN -> norm; pillar reference points at every BEV cell, projected with
 ``K @ T_cam_from_ego``; per-camera visibility; outputs averaged over the cameras that see a query.
 

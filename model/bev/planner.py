@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from model.data.geometry import invert_transform
+from model.data.split import SplitItem, TrainSplit
 
 
 class Command(enum.IntEnum):
@@ -118,7 +119,7 @@ def l2_errors(pred_ego: Tensor, target_ego: Tensor) -> Tensor:
 
 
 def planning_metrics(errors: np.ndarray, valid: np.ndarray, dt_s: float) -> dict[str, float]:
-    """Both conventions (NOTES §5) at 1, 2, 3 s from per-waypoint L2 errors (N, T) and valid (N, T):
+    """Both L2 conventions at 1, 2, 3 s from per-waypoint L2 errors (N, T) and valid (N, T):
     ``l2_at_Xs`` (UniAD: the error at t) and ``l2_avg_Xs`` (VAD/ST-P3: the mean over waypoints up to t).
     Only samples whose waypoints up to t are all valid count (``planned_Xs``); a horizon no sample
     reaches is left out."""
@@ -131,3 +132,21 @@ def planning_metrics(errors: np.ndarray, valid: np.ndarray, dt_s: float) -> dict
             out[f"l2_avg_{seconds}s"] = float(errors[full, :k].mean())
             out[f"planned_{seconds}s"] = int(full.sum())
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class PlanTarget:
+    """A key frame's planning target: the logged future as waypoints and the command derived from it."""
+
+    waypoints: Tensor  # (T, 2) ego frame metres
+    valid: Tensor  # (T,) bool
+    command: int
+
+
+def plan_targets(split: TrainSplit, item: SplitItem, num_waypoints: int, threshold_m: float) -> PlanTarget:
+    """``item``'s first ``num_waypoints`` logged future ego positions in its ego frame, and its command."""
+    sample = split.sample(item.token)
+    futures = [split.sample(t).T_global_from_ego for t in item.future_tokens]
+    waypoints, valid = future_waypoints(sample.T_global_from_ego, futures, num_waypoints)
+    command = driving_command(waypoints, valid, threshold_m)
+    return PlanTarget(torch.from_numpy(waypoints), torch.from_numpy(valid), int(command))

@@ -24,16 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import posixpath
 import re
 import sys
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from model.data.atomic import atomic_write_text
 from model.data.sample import CAMERA_NAMES, DataError, is_finite_number
 
 QA_CATEGORIES: tuple[str, ...] = ("perception", "prediction", "planning", "behavior")
@@ -455,23 +454,6 @@ def scene_to_json(scene: SceneQA) -> dict[str, Any]:
 def to_json(data: DriveLMFile) -> dict[str, Any]:
     """The JSON document, keys in the released files' order."""
     return {token: scene_to_json(scene) for token, scene in data.scenes.items()}
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write via a temporary file in the same folder and rename, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        # mkstemp creates 0600; give the file the mode a plain open() would (0666 minus the umask).
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def json_text(value: Any, indent: int | None) -> str:

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from model.data.drivelm import atomic_write_text, json_text, parse_json_text, read_json_file, read_text_file
+from model.data.atomic import atomic_write_text
+from model.data.drivelm import json_text, parse_json_text, read_json_file, read_text_file
 from model.data.sample import DataError
 
 # The ten question categories of Ego3D-Bench. The BEVLM paper (appendix, Ego3D table) evaluates the

@@ -1,5 +1,6 @@
 """Geometry shared by every part of BEVLM Viewer: rotations, rigid transforms, camera projection,
-box corners, the BEV grid, and the paper's question semantics (view sectors, moving status, range).
+box corners, the ego footprint and the one rectangle-overlap test every collision check uses, the BEV
+grid, and the paper's question semantics (view sectors, moving status, range).
 
 Frames follow nuScenes: *global* (world), *ego* (x forward, y left, z up, origin at the rear axle
 on the ground), *cam* (x right, y down, z forward). A transform named ``T_a_from_b`` is a (4, 4)
@@ -167,6 +168,54 @@ BOX_EDGES: tuple[tuple[int, int], ...] = (
     (4, 5), (5, 6), (6, 7), (7, 4),
     (0, 4), (1, 5), (2, 6), (3, 7),
 )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# The ego footprint and collisions
+
+# nuScenes' ego (a Renault Zoe, about 4.08 x 1.85 x 1.56 m) and where its box centre sits ahead of the
+# ego origin, the rear axle. 1.30 m is the value the generated world (the logged ego's clearances, the
+# closed-loop scenarios' reference impacts) was built with; every collision test uses it.
+EGO_SIZE_LWH: tuple[float, float, float] = (4.08, 1.85, 1.56)
+EGO_CENTER_X = 1.30
+
+
+def footprints(
+    center_xy: np.ndarray, yaw: np.ndarray | float, length: np.ndarray | float, width: np.ndarray | float
+) -> np.ndarray:
+    """(..., 4, 2) corners of rectangles with ``length`` along heading ``yaw``, counter-clockwise from
+    the rear right. The arguments broadcast: (..., 2) centres, (...) headings, lengths and widths."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    fwd = np.stack([c, s], axis=-1) * (np.asarray(length, dtype=np.float64) / 2)[..., None]
+    left = np.stack([-s, c], axis=-1) * (np.asarray(width, dtype=np.float64) / 2)[..., None]
+    signs_f = np.array([-1, 1, 1, -1])[:, None]
+    signs_l = np.array([-1, -1, 1, 1])[:, None]
+    center = np.asarray(center_xy, dtype=np.float64)[..., None, :]
+    return center + signs_f * fwd[..., None, :] + signs_l * left[..., None, :]
+
+
+def ego_footprints(rear_axle_xy: np.ndarray, yaw: np.ndarray | float, margin: float = 0.0) -> np.ndarray:
+    """(..., 4, 2) the ego's footprint at (..., 2) rear-axle positions with (...) headings, grown by
+    ``margin`` on every side."""
+    yaw = np.asarray(yaw, dtype=np.float64)
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    center = np.asarray(rear_axle_xy, dtype=np.float64) + EGO_CENTER_X * heading
+    return footprints(center, yaw, EGO_SIZE_LWH[0] + 2 * margin, EGO_SIZE_LWH[1] + 2 * margin)
+
+
+def rectangles_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
+    """Separating-axis test for batches of rectangles (``footprints``' corners): (..., 4, 2) and
+    (..., 4, 2), broadcast -> (...) bool. Rectangles that only touch do not overlap."""
+    a, b = np.broadcast_arrays(np.asarray(corners_a, np.float64), np.asarray(corners_b, np.float64))
+    overlap = np.ones(a.shape[:-2], dtype=bool)
+    for poly in (a, b):
+        for i in (0, 1):  # a rectangle has two edge directions; their normals are the candidate axes
+            edge = poly[..., i + 1, :] - poly[..., i, :]
+            axis = np.stack([-edge[..., 1], edge[..., 0]], axis=-1)[..., None, :]  # (..., 1, 2)
+            pa, pb = np.sum(a * axis, axis=-1), np.sum(b * axis, axis=-1)  # (..., 4)
+            overlap &= (pa.max(-1) > pb.min(-1)) & (pb.max(-1) > pa.min(-1))
+    return overlap
 
 
 # ---------------------------------------------------------------------------------------------

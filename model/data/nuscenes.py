@@ -12,14 +12,13 @@ import functools
 import hashlib
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from model.data.atomic import atomic_write_text
 from model.data.geometry import (
     invert_transform,
     make_transform,
@@ -950,12 +949,5 @@ class NuScenesBuilder:
         out_dir.mkdir(parents=True, exist_ok=True)
         for name in TABLE_NAMES:
             text = json.dumps(self._tables[name], indent=0, allow_nan=False)
-            fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
-            try:
-                with os.fdopen(fd, "w", encoding="utf-8") as f:
-                    f.write(text)
-                os.replace(tmp, out_dir / f"{name}.json")
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
+            atomic_write_text(out_dir / f"{name}.json", text)
         return out_dir

@@ -10,6 +10,10 @@
 - ``tables``: markdown tables in the paper's layouts, next to the paper's numbers;
 - ``qa_eval``: the questions each QA section asks, one answering pass per model (BEV prefix cache),
   the baselines fitted on the train split;
+- ``options`` (caps and run options), ``sections`` (each section's results), ``rows`` (table rows from
+  them), ``claims`` (the paper's claims judged on those rows), ``results_json`` and ``report``
+  (results.json; tables.md, the README and the plots): the parts of a run's output, by job;
+- ``open_loop``, ``closed_loop``: the planning evaluations (logged futures; re-rendered scenarios);
 - ``run`` (``python -m model.eval``): the whole evaluation, one function per table section, written
   atomically to a results folder with ``plots`` (matplotlib PNGs).
 """

@@ -23,16 +23,8 @@ import sys
 from pathlib import Path
 
 from model.data.sample import DataError
-from model.eval.run import (
-    Caps,
-    EvalError,
-    EvalOptions,
-    Progress,
-    default_data_cache,
-    ensure_split,
-    quick_data,
-    run_evaluation,
-)
+from model.eval.options import Caps, EvalOptions
+from model.eval.run import EvalError, Progress, default_data_cache, ensure_split, quick_data, run_evaluation
 
 TRAIN_SCENES = 3  # scripts/train_shipped.sh's default
 

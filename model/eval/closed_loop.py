@@ -33,14 +33,23 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from model.assemble import PlanningModel, load_planner
+from model.bev.history import history_bev
 from model.bev.inputs import CameraBatch, camera_input, stack_cameras
 from model.bev.planner import Command, PlannerConfig, driving_command, future_waypoints
-from model.data.geometry import invert_transform, make_transform, rot_z
+from model.data.geometry import (
+    EGO_CENTER_X,
+    EGO_SIZE_LWH,
+    footprints,
+    invert_transform,
+    make_transform,
+    rectangles_overlap,
+    rot_z,
+)
 from model.data.rig import RigCamera, make_rig
 from model.data.sample import CAMERA_NAMES
-from model.data.world.agents import EGO_CENTER_X, EGO_SIZE_LWH, Scene, footprints
+from model.data.world.agents import Scene
 from model.data.world.generate import DEFAULT_SCALE, JPEG_QUALITY
-from model.data.world.layout import rectangles_overlap
 from model.data.world.render import render_cameras
 from model.data.world.scenarios import (
     FrontalVehicle,
@@ -51,7 +60,6 @@ from model.data.world.scenarios import (
     build_scenario,
 )
 from model.data.world.state import AgentState, WorldState
-from model.eval.open_loop import PlanningModel, load_planning_model
 from model.eval.planning import STANDING_STILL_M, ClosedLoopRun, impact_speed
 
 SCENARIO_CLASSES: tuple[type, ...] = (StationaryObstacle, FrontalVehicle, SideCutIn)
@@ -313,8 +321,8 @@ class CheckpointDriver:
             render_cameras(observation.world, self.rig), self.rig, self.model.model.encoder.image_hw
         ).to(device)
         T_global_from_ego = observation.ego.T_global_from_ego
-        # Training's temporal input: the previous frame's BEV from its own images, without history.
-        own_bev = encoder(batch)  # (1, C, rows, cols)
+        # The next step's temporal input (model.bev.history); without history it is the BEV itself.
+        own_bev = history_bev(encoder, batch)  # (1, C, rows, cols)
         bev = own_bev
         if self.model.model.history and self._prev is not None:
             prev_bev, T_global_from_prev = self._prev
@@ -418,7 +426,7 @@ def evaluate_closed_loop(
 ) -> list[ClosedLoopRun]:
     """Every run of the benchmark with ``checkpoint``'s encoder + planner driving; aggregate with
     ``model.eval.planning.summarize_over_seeds``."""
-    driver = CheckpointDriver(load_planning_model(checkpoint, device), config.scale)
+    driver = CheckpointDriver(load_planner(checkpoint, device), config.scale)
     # Every scene is built (a fraction of a second each) and checked before the first, slow, run.
     scenes = [build_scenario(scenario, seed) for scenario, seed in benchmark_scenarios(config)]
     for s in scenes:

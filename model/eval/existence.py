@@ -19,6 +19,7 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, iter_qa
 from model.data.geometry import VIEW_NAMES
 from model.data.sample import DataError, Sample
@@ -30,7 +31,6 @@ from model.data.world.questions import (
     frame_objects,
     view_sectors,
 )
-from model.eval.metrics import parse_yes_no
 
 VIEWS: tuple[str, ...] = tuple(VIEW_NAMES.values())  # "front", "front left", ...
 

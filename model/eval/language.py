@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
+from model.data.atomic import atomic_write_text
 from model.data.drivelm import (
     DriveLMFile,
     KeyFrame,
     QAItem,
     QARecord,
     SceneQA,
-    atomic_write_text,
     iter_qa,
     read_json_file,
 )

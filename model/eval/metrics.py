@@ -13,26 +13,10 @@ paper's numbers) and ``macro_accuracy`` (the mean over classes, as its caption s
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from model.data.sample import DETECTION_CLASSES
-
-_FIRST_WORD_RE = re.compile(r"[a-z]+")
-
-
-def parse_yes_no(text: str | None) -> bool | None:
-    """ "Yes." / "yes, there are ..." -> True, "No." -> False; anything else (or None) -> None.
-
-    Only the first word counts, so "No, but there is a truck" is a no and "Maybe yes" is unparsed.
-    """
-    if text is None:
-        return None
-    match = _FIRST_WORD_RE.match(text.strip().lower())
-    if match is None:
-        return None
-    return {"yes": True, "no": False}.get(match.group(0))
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ the driving command derived from the logged future (``plan_targets``), and the p
 the logged ego future: L2 in both conventions and collisions of the ego footprint with the ground-truth
 boxes of the other agents at each future key frame, moved into the current ego frame.
 
-Only the encoder and the planner are loaded (``load_planning_model``): planning never needs the LLM.
+Only the encoder and the planner are loaded (``model.assemble.load_planner``): planning never needs the LLM.
 """
 
 from __future__ import annotations
@@ -18,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.bev.encoder import BevEncoder
-from model.bev.planner import PlannerConfig, PlannerHead
+from model.assemble import load_planner
+from model.bev.history import FrozenBev
+from model.bev.planner import plan_targets
 from model.data.geometry import invert_transform
 from model.data.sample import Box3D
+from model.data.split import SplitItem, TrainSplit, spread
 from model.eval.planning import (
     L2Report,
     OrientedBoxes,
@@ -30,50 +32,8 @@ from model.eval.planning import (
     l2_report,
     plan_collisions,
 )
-from model.lm.checkpoint import CONFIG_FILE, CheckpointError, load_checkpoint, read_checkpoint_info
-from model.train.config import ModelConfig, TrainConfig, apply_overrides
-from model.train.data import SplitItem, TrainSplit, spread
-from model.train.stages import FrozenBev, plan_targets
 
 _BATCH = 4  # key frames encoded together; more buys nothing on a CPU and costs memory
-
-
-@dataclass(frozen=True, eq=False)  # holds modules: compare by identity
-class PlanningModel:
-    """A checkpoint's encoder and planner, in eval mode, with the configs they were trained with."""
-
-    encoder: BevEncoder
-    planner: PlannerHead
-    model: ModelConfig
-    source: Path
-
-    @property
-    def planner_config(self) -> PlannerConfig:
-        return self.planner.config
-
-
-def load_planning_model(checkpoint: Path, device: torch.device | str = "cpu") -> PlanningModel:
-    """Encoder + planner of a ``plan`` stage artifact; its other modules (and the LLM) are not loaded."""
-    checkpoint = Path(checkpoint)
-    info = read_checkpoint_info(checkpoint)
-    missing = [m for m in ("encoder", "planner") if m not in info.modules]
-    if missing:
-        raise CheckpointError(
-            f"{checkpoint}: a planning evaluation needs modules ['encoder', 'planner'], it lacks {missing} "
-            f"(it holds {list(info.modules)}; train the plan stage on it first)"
-        )
-    saved = info.config if isinstance(info.config, dict) else {}
-    config = apply_overrides(
-        TrainConfig(),
-        {k: v for k, v in saved.items() if k != "provenance"},
-        f"{checkpoint}/{CONFIG_FILE}: config",
-    )
-    encoder = BevEncoder(config.model.encoder)
-    planner = PlannerHead(config.plan.planner)
-    load_checkpoint(checkpoint, {"encoder": encoder, "planner": planner}, subset=True)
-    encoder.to(device).eval()
-    planner.to(device).eval()
-    return PlanningModel(encoder, planner, config.model, checkpoint)
 
 
 @dataclass(frozen=True)
@@ -118,7 +78,7 @@ def evaluate_open_loop(
     """L2 and collision rates of ``checkpoint``'s plans on the key frames of ``split_root`` that have a
     full logged future; ``max_samples`` of them spread over the split (all when None)."""
     device = torch.device(device)
-    model = load_planning_model(checkpoint, device)
+    model = load_planner(checkpoint, device)
     cfg = model.planner_config
     split = TrainSplit(split_root)
     items = [item for item in split.items if len(item.future_tokens) >= cfg.num_waypoints]
@@ -131,7 +91,9 @@ def evaluate_open_loop(
         if max_samples < 1:
             raise ValueError(f"max_samples must be >= 1, got {max_samples}")
         items = spread(items, max_samples)
-    bev_source = FrozenBev(model.encoder, split, model.model, device, cache=False)
+    bev_source = FrozenBev(
+        model.encoder, split, model.model.encoder.image_hw, model.model.history, device, cache=False
+    )
     preds, targets, collisions = [], [], []
     for start in range(0, len(items), _BATCH):
         chunk = items[start : start + _BATCH]

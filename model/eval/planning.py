@@ -1,13 +1,14 @@
 """Planning scores: open-loop L2 and collision rate (Table 4), the NeuroNCAP score and its aggregation.
 
 Open loop. Plans are 6 ego waypoints at 0.5 s (3 s), in the current ego frame. Two conventions are in
-use (NOTES §5): UniAD reports the L2 *at* 1/2/3 s (waypoints 1/3/5), VAD and ST-P3 the *average up to*
+use: UniAD reports the L2 *at* 1/2/3 s (waypoints 1/3/5), VAD and ST-P3 the *average up to*
 t; the paper's Avg.L2 is the mean of the three. Both come from ``model.bev.planner.planning_metrics``
 (the trainer's own validation numbers use it too), so training logs and tables cannot disagree.
 
-Collision. The ego footprint (nuScenes' Renault Zoe, 4.08 x 1.85 m, centre 1.29 m ahead of the rear
-axle that the waypoints track) is placed at every waypoint, heading along the path, and tested with a
-separating-axis test against the ground-truth boxes of the same future time.
+Collision. The ego footprint (``model.data.geometry.ego_footprints``: nuScenes' Renault Zoe, centred
+EGO_CENTER_X ahead of the rear axle that the waypoints track) is placed at every waypoint, heading along
+the path, and tested with ``rectangles_overlap`` against the ground-truth boxes of the same future time:
+the same footprint and test as the closed-loop runs and the generated planning answers.
 
 Closed loop (NeuroNCAP, Ljungbergh et al. 2024, and its ``scripts/aggregate_results.py``). A run's score
 is 5 without a collision, else 4 * max(0, 1 - v_impact / v_reference), v_impact the relative speed at
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.bev.planner import planning_metrics
-from model.data.world.questions import EGO_CENTER_X, EGO_LENGTH, EGO_WIDTH, rects_overlap
+from model.data.geometry import ego_footprints, footprints, rectangles_overlap
 
 HORIZONS_S: tuple[int, ...] = (1, 2, 3)
 SCENARIO_TYPES: tuple[str, ...] = ("stationary", "frontal", "side")
@@ -113,26 +114,17 @@ def waypoint_headings(waypoints_ego: np.ndarray) -> np.ndarray:
     return headings
 
 
-def plan_collisions(
-    waypoints_ego: np.ndarray,
-    boxes_per_step: Sequence[OrientedBoxes],
-    ego_length: float = EGO_LENGTH,
-    ego_width: float = EGO_WIDTH,
-    ego_center_x: float = EGO_CENTER_X,
-) -> np.ndarray:
+def plan_collisions(waypoints_ego: np.ndarray, boxes_per_step: Sequence[OrientedBoxes]) -> np.ndarray:
     """(T, 2) planned rear-axle positions and the GT boxes at each of those T times -> (T,) bool."""
     waypoints_ego = np.asarray(waypoints_ego, dtype=np.float64)
     if len(boxes_per_step) != len(waypoints_ego):
         raise ValueError(f"{len(boxes_per_step)} box sets for {len(waypoints_ego)} waypoints")
-    headings = waypoint_headings(waypoints_ego)
-    centers = waypoints_ego + ego_center_x * np.stack([np.cos(headings), np.sin(headings)], axis=1)  # (T, 2)
-    ego_half = np.array([ego_length / 2, ego_width / 2])
+    ego_fp = ego_footprints(waypoints_ego, waypoint_headings(waypoints_ego))  # (T, 4, 2)
     out = np.zeros(len(waypoints_ego), dtype=bool)
     for t, boxes in enumerate(boxes_per_step):
         if len(boxes.xy):
-            out[t] = bool(
-                rects_overlap(centers[t], headings[t], ego_half, boxes.xy, boxes.yaw, boxes.size_lw / 2).any()
-            )
+            boxes_fp = footprints(boxes.xy, boxes.yaw, boxes.size_lw[:, 0], boxes.size_lw[:, 1])  # (M, 4, 2)
+            out[t] = bool(rectangles_overlap(ego_fp[t], boxes_fp).any())
     return out
 
 

@@ -8,8 +8,9 @@ each sample once (``BevStore``, shared by models whose encoders are bit-identica
 The same query asked by two sections is answered once.
 
 Existence answers are generated (greedy, a few new tokens) and parsed by their first word
-(``metrics.parse_yes_no``), as the paper does: scoring "Yes."/"No." with ``BevLM.score_answer`` would
-rerun the whole prompt without the prefix cache per question, so it is not cheaper here.
+(``model.data.answers.parse_yes_no``), as the paper does: scoring "Yes."/"No." with
+``BevLM.score_answer`` would rerun the whole prompt without the prefix cache per question, so it is
+not cheaper here.
 
 Selections are seeded and stratified (``stratified_sample``): the same questions for every model.
 """
@@ -23,19 +24,20 @@ import random
 import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TypeVar
 
 import torch
 from torch import Tensor
 
-from app.models import ViewerModel
-from model.bev.detection import DetectedBox, DetectionConfig, DetectionHead, decode
-from model.bev.inputs import ego_motion, samples_to_batch
+from model.assemble import LoadedBevLm
+from model.bev.detection import DetectedBox, DetectionHead, decode
+from model.bev.history import KeyFrameBev
+from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, KeyFrame, SceneQA, iter_qa
 from model.data.ego3d import Ego3DItem
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.sample import Sample
+from model.data.split import TrainSplit
 from model.data.world.questions import view_sectors
 from model.eval.baselines import (
     MajorityClass,
@@ -51,9 +53,6 @@ from model.eval.baselines import (
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.existence import ExistenceQuestion, parse_existence_question
 from model.eval.language import challenge_test_file
-from model.eval.metrics import parse_yes_no
-from model.lm.checkpoint import load_checkpoint
-from model.train.data import TrainSplit
 
 T = TypeVar("T")
 
@@ -181,7 +180,7 @@ def select_ego3d(items: Sequence[Ego3DItem], allowed: frozenset[str], cap: int, 
 # BEV features, encoded once per (encoder, sample)
 
 
-def encoder_fingerprint(vm: ViewerModel) -> str:
+def encoder_fingerprint(vm: LoadedBevLm) -> str:
     """sha256 of the encoder's weights and input settings: two models with the same fingerprint
     produce the same BEV for a sample, so it is encoded once for both."""
     digest = hashlib.sha256()
@@ -200,51 +199,38 @@ def encoder_fingerprint(vm: ViewerModel) -> str:
 class BevStore:
     """Encoder outputs (1, C, H, W) per (encoder fingerprint, sample token) of one split.
 
-    With history (``ViewerModel.uses_history``) a sample's BEV takes the previous key frame's BEV,
-    computed from that frame's own images without history, as the temporal input (the training
-    stages' and the viewer's convention)."""
+    Each sample is encoded by ``model.bev.history`` (:class:`KeyFrameBev`, one per fingerprint): with
+    history (``LoadedBevLm.uses_history``) it takes the previous key frame's own BEV as the temporal
+    input, as training and the viewer do."""
 
     def __init__(self, split: TrainSplit) -> None:
         self.split = split
         self._bev: dict[tuple[str, str], Tensor] = {}
-        self._plain: dict[tuple[str, str], Tensor] = {}
+        self._encoders: dict[str, KeyFrameBev] = {}
         self._fingerprints: dict[int, str] = {}
         self.encode_s: dict[str, float] = {}  # fingerprint -> encoder seconds spent
 
-    def fingerprint(self, vm: ViewerModel) -> str:
+    def fingerprint(self, vm: LoadedBevLm) -> str:
         key = id(vm.model)
         if key not in self._fingerprints:
             self._fingerprints[key] = encoder_fingerprint(vm)
         return self._fingerprints[key]
 
     @torch.no_grad()
-    def bev(self, vm: ViewerModel, token: str) -> Tensor:
+    def bev(self, vm: LoadedBevLm, token: str) -> Tensor:
         fp = self.fingerprint(vm)
         hit = self._bev.get((fp, token))
         if hit is not None:
             return hit
         start = time.perf_counter()
-        sample = self.split.sample(token)
-        prev_token = self.split.item(token).prev_token
-        if vm.uses_history and prev_token is not None:
-            prev = self.split.sample(prev_token)
-            bev = vm.model.encode(
-                samples_to_batch([sample], vm.image_hw),
-                prev_bev=self._plain_bev(vm, fp, prev),
-                T_prev_ego_from_cur_ego=ego_motion(prev, sample),
+        if fp not in self._encoders:
+            self._encoders[fp] = KeyFrameBev(
+                vm.model.encode, vm.model.encoder, self.split.sample, vm.image_hw, vm.uses_history
             )
-        else:
-            bev = self._plain_bev(vm, fp, sample)
+        bev = self._encoders[fp].features(self.split.sample(token))
         self._bev[(fp, token)] = bev
         self.encode_s[fp] = self.encode_s.get(fp, 0.0) + time.perf_counter() - start
         return bev
-
-    def _plain_bev(self, vm: ViewerModel, fp: str, sample: Sample) -> Tensor:
-        hit = self._plain.get((fp, sample.token))
-        if hit is None:
-            hit = vm.model.encode(samples_to_batch([sample], vm.image_hw))
-            self._plain[(fp, sample.token)] = hit
-        return hit
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,7 +266,7 @@ class AnswerBook:
 
 
 def answer_queries(
-    vm: ViewerModel, store: BevStore, queries: Mapping[Section, Sequence[Query]]
+    vm: LoadedBevLm, store: BevStore, queries: Mapping[Section, Sequence[Query]]
 ) -> AnswerBook:
     """Answer every query: per sample one encode (via ``store``), one prefill, then its questions."""
     by_sample: dict[str, list[tuple[Section, Query]]] = {}
@@ -347,14 +333,6 @@ class Baseline(enum.Enum):
     MAJORITY = "majority"
     PROBE = "probe"
     DETECTION = "detection"
-
-
-def load_detection_head(directory: Path, config: DetectionConfig) -> DetectionHead:
-    """The detection head stored in a checkpoint directory beside the modules ``load_models`` keeps
-    (``app.models`` builds it only to load strictly, then drops it). Loaded strictly."""
-    head = DetectionHead(config)
-    load_checkpoint(directory, {"detection": head}, subset=True)
-    return head.eval()
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors and boxes: compare by identity

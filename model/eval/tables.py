@@ -1,6 +1,6 @@
 """Markdown tables in the paper's layouts, printed next to the paper's own numbers.
 
-Every table lists this project's rows first, then the paper's rows (copied from ``paper/BEVLM.tex``;
+Every table lists this project's rows first, then the paper's rows (copied from the BEVLM paper;
 the constants below). Absolute numbers are not comparable (a 135 M LLM on a generated world against
 InternVL3 on nuScenes), so agreement is judged on the paper's *claims*: orderings ("B tokens beat image
 tokens") or closeness ("pooling is within a point of convolution"). ``PAPER_CLAIMS`` states them on

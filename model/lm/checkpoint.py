@@ -13,9 +13,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-import os
-import shutil
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from model.data.atomic import staging_dir, swap_dir
 from model.lm.llm import LoadedLlm, file_sha256
 
 FORMAT = "bevlm-checkpoint"
@@ -94,9 +92,9 @@ def save_checkpoint(
             tensors[f"{name}.{key}"] = tensor.detach().cpu().contiguous().clone()
     llm_ref = LlmRef(llm.name, llm.content_hash) if isinstance(llm, LoadedLlm) else llm
 
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
-    try:
+    if directory.exists() and not (directory / CONFIG_FILE).is_file():
+        raise FileExistsError(f"{directory} exists and is not a checkpoint; refusing to replace it")
+    with staging_dir(directory) as tmp:
         save_file(tensors, tmp / WEIGHTS_FILE, metadata={"format": FORMAT})
         meta = {
             "format": FORMAT,
@@ -107,22 +105,8 @@ def save_checkpoint(
             "config": to_jsonable(config),
         }
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
-        _swap_into_place(tmp, directory)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        swap_dir(tmp, directory)
     return directory
-
-
-def _swap_into_place(tmp: Path, directory: Path) -> None:
-    if not directory.exists():
-        os.replace(tmp, directory)
-        return
-    if not (directory / CONFIG_FILE).is_file():
-        raise FileExistsError(f"{directory} exists and is not a checkpoint; refusing to replace it")
-    old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
-    os.replace(directory, old)
-    os.replace(tmp, directory)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def read_checkpoint_info(path: Path) -> CheckpointInfo:

@@ -35,7 +35,7 @@ class Downsample(enum.Enum):
 class ProjectorConfig:
     downsample: Downsample = Downsample.MAX_POOL
     # Token grid fed to the LLM. The paper uses 50x50 = 2,500 tokens; 25x25 = 625 here because a
-    # SmolLM2 forward+backward on 2 CPU cores costs ~12 s at 625 and ~45 s at 2,500 (NOTES section 2).
+    # SmolLM2 forward+backward on 2 CPU cores costs ~12 s at 625 and ~45 s at 2,500.
     token_grid: tuple[int, int] = (25, 25)
 
 

@@ -41,17 +41,11 @@ from pathlib import Path
 
 import torch
 
+from model.config import ConfigError, config_to_dict
 from model.data.sample import DataError
+from model.data.split import TrainSplit
 from model.lm.checkpoint import CONFIG_FILE, CheckpointError
-from model.train.config import (
-    PRESETS,
-    ConfigError,
-    TrainConfig,
-    config_to_dict,
-    load_config,
-    preset,
-)
-from model.train.data import TrainSplit
+from model.train.config import PRESETS, TrainConfig, load_config, preset
 from model.train.loop import (
     METRICS_FILE,
     STATE_DIR,

@@ -29,7 +29,6 @@ import random
 import shutil
 import signal
 import sys
-import tempfile
 import time
 import zlib
 from collections.abc import Iterator
@@ -44,6 +43,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from model.data.atomic import atomic_write_text, staging_dir, swap_dir
 from model.lm.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model.train.config import LoopConfig, OptimConfig, Schedule
 from model.train.data import Slot, global_batch, shard, total_steps
@@ -212,8 +212,7 @@ def save_train_state(
     root = out / STATE_DIR
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"{_STEP_PREFIX}{step:08d}"
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{final.name}-", dir=root))
-    try:
+    with staging_dir(final) as tmp:
         save_checkpoint(tmp / "weights", modules, config={"step": step})
         tensors, groups = _optimizer_tensors(optimizer, names)
         tensors["rng.torch"] = torch.get_rng_state()
@@ -232,16 +231,12 @@ def save_train_state(
         }
         (tmp / "state.json").write_text(json.dumps(state, indent=1) + "\n")
         _fsync_tree(tmp)
-        if final.exists():  # re-saving a step (a resumed run stopped at once): replace it
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        swap_dir(tmp, final)  # re-saving a step (a resumed run stopped at once) replaces it
         fd = os.open(root, os.O_RDONLY)
         try:
             os.fsync(fd)
         finally:
             os.close(fd)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     for _, old in checkpoint_dirs(out)[keep:]:
         shutil.rmtree(old, ignore_errors=True)
     return final
@@ -369,9 +364,7 @@ def _truncate_metrics(out: Path, stage: str, after_step: int) -> None:
         if record.get("stage") == stage and record.get("step", 0) > after_step:
             continue
         kept.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(k + "\n" for k in kept), encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(k + "\n" for k in kept))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -573,8 +566,10 @@ def _tidy_state_dir(out: Path, unreadable: list[Path]) -> None:
     root = out / STATE_DIR
     if not root.is_dir():
         return
-    for path in root.glob(".tmp-*"):
-        shutil.rmtree(path, ignore_errors=True)
+    # staging_dir's ".step-N.tmp-*" and swap_dir's ".step-N.old-*", and ".tmp-*" of older versions.
+    for pattern in (".*.tmp-*", ".*.old-*", ".tmp-*"):
+        for path in root.glob(pattern):
+            shutil.rmtree(path, ignore_errors=True)
     for path in unreadable:
         os.replace(path, root / f".unreadable-{path.name}-{int(time.time())}")
 

@@ -19,9 +19,8 @@ the run's whole :class:`TrainConfig` (keys ``model``, ``plan``...) plus ``proven
 init chain, command, steps, samples/s). ``plan`` keeps the modules of its init, so ``plan`` on the
 align output is the viewer's *baseline* and ``plan`` on the distill output its *distilled* model.
 
-The encoder's temporal input, wherever it is used (training, caching, validation): the previous key
-frame's BEV computed from that frame's own images without history, in eval mode, without gradients
-(BEVFormer's ``obtain_history_bev`` with a queue of one).
+The encoder's temporal input, wherever it is used (training, caching, validation), is the one rule of
+``model.bev.history``; every module is built from the model config by ``model.assemble``.
 
 Image tokens (``model.tokens`` = image, the paper's I_UniAD tokens) are trained by align only: the
 frozen encoder's coarsest FPN level per sample takes the BEV's place (cached the same way), and the
@@ -31,13 +30,9 @@ through BEV tokens and refuse the setting.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 import shutil
-import tempfile
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,19 +40,23 @@ import torch
 from torch import Tensor, nn
 from transformers import AutoModelForCausalLM
 
+from model.assemble import build_bevlm
 from model.bev.detection import DetectionHead, DetectionOutput, build_targets, detection_loss
 from model.bev.encoder import BevEncoder
-from model.bev.inputs import ego_motion, samples_to_batch
+from model.bev.history import FrozenBev, encode_items, eval_mode
 from model.bev.planner import (
     PlannerHead,
-    driving_command,
-    future_waypoints,
+    PlanTarget,
     l2_errors,
+    plan_targets,
     planning_loss,
     planning_metrics,
 )
+from model.config import ConfigError, ModelConfig, apply_overrides, config_diff
+from model.data.atomic import staging_dir
 from model.data.drivelm import QA_CATEGORIES
-from model.lm.bevlm import BevLM, BevLmConfig
+from model.data.split import SplitItem, TrainSplit, select_qa, spread
+from model.lm.bevlm import BevLM
 from model.lm.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -69,8 +68,7 @@ from model.lm.checkpoint import (
 )
 from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm, state_dict_sha256
 from model.lm.projector import TokenSource
-from model.train.config import ConfigError, ModelConfig, TrainConfig, ValConfig, apply_overrides, config_diff
-from model.train.data import SplitItem, TrainSplit, select_qa, spread
+from model.train.config import TrainConfig, ValConfig
 from model.train.loop import DistContext, ParamGroup, StepLoss
 
 STAGES: tuple[str, ...] = ("detect", "align", "distill", "rand-aux", "plan")
@@ -81,101 +79,18 @@ PROJECTOR_MODULES = ("downsampler", "projector", "bev_markers")  # of a BEV-toke
 # Building blocks
 
 
-def bevlm_config(model: ModelConfig) -> BevLmConfig:
-    grid = model.encoder.grid
-    return BevLmConfig(
-        bev_channels=model.encoder.embed_dim,
-        bev_hw=(grid.rows, grid.cols),
-        projector=model.projector,
-        tokens=model.tokens,
-        image_hw=model.image_feature_hw,
-        image_token_grid=model.image_token_grid,
+def _encoding(model: ModelConfig) -> tuple[tuple[int, int], bool]:
+    """(image_hw, history): how ``model.bev.history`` encodes a key frame for this model."""
+    return model.encoder.image_hw, model.history
+
+
+def _frozen_bev(
+    encoder: BevEncoder, split: TrainSplit, model: ModelConfig, device: torch.device, cache: bool
+) -> FrozenBev:
+    """The frozen encoder's BEV (image-token models: its image features) per sample."""
+    return FrozenBev(
+        encoder, split, *_encoding(model), device, cache, image_tokens=model.tokens is TokenSource.IMAGE
     )
-
-
-@contextlib.contextmanager
-def eval_mode(module: nn.Module) -> Iterator[None]:
-    was_training = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was_training)
-
-
-def encode_items(
-    encoder: BevEncoder, split: TrainSplit, items: list[SplitItem], model: ModelConfig, device: torch.device
-) -> Tensor:
-    """BEV features (B, C, rows, cols) of ``items`` in the encoder's current mode and grad mode.
-
-    With ``model.history``, items with a previous key frame get its BEV (own images, no history, eval,
-    no grad) aligned by ego motion; items and groups are encoded separately by whether they have one."""
-    hw = model.encoder.image_hw
-    samples = [split.sample(item.token) for item in items]
-    if not model.history:
-        return encoder(samples_to_batch(samples, hw).to(device))
-    with_prev = [i for i, item in enumerate(items) if item.prev_token is not None]
-    without = [i for i, item in enumerate(items) if item.prev_token is None]
-    out: list[Tensor | None] = [None] * len(items)
-    if without:
-        bev = encoder(samples_to_batch([samples[i] for i in without], hw).to(device))
-        for j, i in enumerate(without):
-            out[i] = bev[j]
-    if with_prev:
-        prevs = [split.sample(items[i].prev_token) for i in with_prev]  # type: ignore[arg-type]
-        with torch.no_grad(), eval_mode(encoder):
-            prev_bev = encoder(samples_to_batch(prevs, hw).to(device))  # (b, C, rows, cols)
-        motion = torch.stack([ego_motion(p, samples[i]) for p, i in zip(prevs, with_prev, strict=True)])
-        bev = encoder(
-            samples_to_batch([samples[i] for i in with_prev], hw).to(device),
-            prev_bev=prev_bev,
-            T_prev_ego_from_cur_ego=motion.to(device),
-        )
-        for j, i in enumerate(with_prev):
-            out[i] = bev[j]
-    return torch.stack(out)  # type: ignore[arg-type]
-
-
-def encode_image_items(
-    encoder: BevEncoder, split: TrainSplit, items: list[SplitItem], model: ModelConfig, device: torch.device
-) -> Tensor:
-    """The coarsest FPN level (B, 6, C, h, w) of ``items``' cameras: what image tokens are made of
-    (``BevLM.encode`` for ``TokenSource.IMAGE``). The backbone reads the current images only: no history."""
-    samples = [split.sample(item.token) for item in items]
-    return encoder.image_features(samples_to_batch(samples, model.encoder.image_hw).to(device).images)[-1]
-
-
-class FrozenBev:
-    """A frozen encoder's BEV per sample token, computed once (eval mode, no grad) and kept. With
-    ``source=TokenSource.IMAGE`` it keeps the image-token features instead (``encode_image_items``),
-    so either kind feeds ``BevLM.tokens``."""
-
-    def __init__(
-        self,
-        encoder: BevEncoder,
-        split: TrainSplit,
-        model: ModelConfig,
-        device: torch.device,
-        cache: bool,
-        source: TokenSource = TokenSource.BEV,
-    ):
-        self.encoder, self.split, self.model, self.device, self.cache = encoder, split, model, device, cache
-        self.source = source
-        self._store: dict[str, Tensor] = {}
-
-    @torch.no_grad()
-    def get(self, items: list[SplitItem]) -> Tensor:
-        missing = [item for item in items if item.token not in self._store]
-        if missing:
-            encode = encode_items if self.source is TokenSource.BEV else encode_image_items
-            with eval_mode(self.encoder):
-                bev = encode(self.encoder, self.split, missing, self.model, self.device)
-            if not self.cache:
-                fresh = {item.token: bev[j] for j, item in enumerate(missing)}
-                return torch.stack([fresh[item.token] for item in items])
-            for j, item in enumerate(missing):
-                self._store[item.token] = bev[j]
-        return torch.stack([self._store[item.token] for item in items])
 
 
 def _named(prefix: str, module: nn.Module) -> list[tuple[str, nn.Parameter]]:
@@ -245,16 +160,13 @@ def export_artifact(
     the two files are moved in: weights first, then the config holding their sha256, so a reader never
     pairs a new config with old weights unnoticed."""
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".export-*"):  # left by a process killed while exporting
+    for stale in [*out.glob(".export-*"), *out.glob(".export.tmp-*")]:  # a process killed while exporting
         shutil.rmtree(stale, ignore_errors=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
-    try:
+    with staging_dir(out / "export") as tmp:
         save_checkpoint(tmp / "artifact", modules, config=config, llm=llm)
         (out / CONFIG_FILE).unlink(missing_ok=True)
         for name in (WEIGHTS_FILE, CONFIG_FILE):
             (tmp / "artifact" / name).replace(out / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -315,7 +227,7 @@ class DetectStage(_StageBase):
 
     def loss(self, slots) -> StepLoss:
         items = self._items(slots)
-        bev = encode_items(self.encoder, self.split, items, self.config.model, self.device)
+        bev = encode_items(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
         losses = per_sample_detection(
             self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
         )
@@ -352,7 +264,7 @@ def validate_detection(
     heat, reg = [], []
     with eval_mode(encoder), eval_mode(head), torch.no_grad():
         for item in items:
-            bev = encode_items(encoder, split, [item], model, device)
+            bev = encode_items(encoder, split, [item], *_encoding(model), device)
             (loss,) = per_sample_detection(head(bev), [split.sample(item.token).boxes], head)
             heat.append(float(loss.heatmap))
             reg.append(float(loss.regression))
@@ -397,7 +309,7 @@ class AlignStage(_QAStage):
         self.llm = load_llm_for(config.model)
         self.encoder = BevEncoder(config.model.encoder)
         self.detection = DetectionHead(config.model.detection)
-        self.bevlm = BevLM(None, self.llm, bevlm_config(config.model))
+        self.bevlm = build_bevlm(config.model, self.llm, with_encoder=False)
         loaded = {"encoder": self.encoder, "detection": self.detection}
         has_projector = "projector" in init.modules  # re-aligning an aligned model
         if has_projector:
@@ -408,9 +320,7 @@ class AlignStage(_QAStage):
         self.bevlm.to(self.device)
         _freeze(self.encoder)
         _freeze(self.detection)
-        self.bev = FrozenBev(
-            self.encoder, split, config.model, self.device, config.align.cache_bev, config.model.tokens
-        )
+        self.bev = _frozen_bev(self.encoder, split, config.model, self.device, config.align.cache_bev)
         self.categories = config.align.categories
         self.max_qa = config.align.max_qa_per_sample
         self.items = split.with_qa(self.categories)
@@ -438,8 +348,7 @@ class AlignStage(_QAStage):
         return StepLoss(total=total, parts={"loss": float(total.detach()), "qa_per_sample": float(n_qa)})
 
     def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
-        model = self.config.model
-        source = FrozenBev(self.encoder, split, model, self.device, cache=False, source=model.tokens)
+        source = _frozen_bev(self.encoder, split, self.config.model, self.device, cache=False)
         return validate_qa(self.bevlm, source.get, split, val, self.config.seed)
 
 
@@ -515,7 +424,7 @@ class DistillStage(_QAStage):
         self.llm = llm
         self.encoder = BevEncoder(config.model.encoder)
         self.detection = DetectionHead(config.model.detection)
-        self.bevlm = BevLM(None, llm, bevlm_config(config.model))
+        self.bevlm = build_bevlm(config.model, llm, with_encoder=False)
         loaded: dict[str, nn.Module] = {"encoder": self.encoder, "detection": self.detection}
         projector_modules = dict(self.bevlm.trainable_modules())
         if "projector" in init.modules:
@@ -582,7 +491,7 @@ class DistillStage(_QAStage):
     def loss(self, slots) -> StepLoss:
         d = self.config.distill
         items = self._items(slots)
-        bev = encode_items(self.encoder, self.split, items, self.config.model, self.device)
+        bev = encode_items(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
         qa_losses, n_qa = self._qa_loss(self.bevlm, bev, items, slots)
         det_losses = per_sample_detection(
             self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
@@ -610,24 +519,9 @@ class DistillStage(_QAStage):
             self.device,
         )
         if not self.random_aux:
-            source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+            source = _frozen_bev(self.encoder, split, self.config.model, self.device, cache=False)
             out.update(validate_qa(self.bevlm, source.get, split, val, self.config.seed))
         return out
-
-
-@dataclass(frozen=True, eq=False)
-class PlanTarget:
-    waypoints: Tensor  # (T, 2) ego frame metres
-    valid: Tensor  # (T,) bool
-    command: int
-
-
-def plan_targets(split: TrainSplit, item: SplitItem, num_waypoints: int, threshold_m: float) -> PlanTarget:
-    sample = split.sample(item.token)
-    futures = [split.sample(t).T_global_from_ego for t in item.future_tokens]
-    waypoints, valid = future_waypoints(sample.T_global_from_ego, futures, num_waypoints)
-    command = driving_command(waypoints, valid, threshold_m)
-    return PlanTarget(torch.from_numpy(waypoints), torch.from_numpy(valid), int(command))
 
 
 class PlanStage(_StageBase):
@@ -653,7 +547,7 @@ class PlanStage(_StageBase):
         llm = None
         if "projector" in init.modules:
             llm = load_llm_for(config.model)  # to shape the projector and markers, and check its hash
-            self.riders.update(BevLM(None, llm, bevlm_config(config.model)).trainable_modules())
+            self.riders.update(build_bevlm(config.model, llm, with_encoder=False).trainable_modules())
         unknown = set(init.modules) - set(self.riders)
         if unknown:
             raise ConfigError(f"plan: --init {init.path} holds modules {sorted(unknown)} plan cannot carry")
@@ -662,7 +556,7 @@ class PlanStage(_StageBase):
         self.encoder.to(self.device)
         _freeze(self.encoder)
         self.planner = PlannerHead(planner_cfg).to(self.device)
-        self.bev = FrozenBev(self.encoder, split, config.model, self.device, config.plan.cache_bev)
+        self.bev = _frozen_bev(self.encoder, split, config.model, self.device, config.plan.cache_bev)
         self.items = [item for item in split.items if item.future_tokens]
         if not self.items:
             raise ConfigError(f"plan: no sample of {split.root} has a following key frame")
@@ -712,7 +606,7 @@ class PlanStage(_StageBase):
             item.token: plan_targets(split, item, cfg.num_waypoints, cfg.command_threshold_m)
             for item in items
         }
-        source = FrozenBev(self.encoder, split, self.config.model, self.device, cache=False)
+        source = _frozen_bev(self.encoder, split, self.config.model, self.device, cache=False)
         errors, valids = [], []
         with eval_mode(self.planner):
             for item in items:

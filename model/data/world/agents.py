@@ -23,7 +23,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from model.data.geometry import MOVING_SPEED_MPS, make_transform, rot_z
+from model.data.geometry import (
+    EGO_CENTER_X,
+    EGO_SIZE_LWH,
+    MOVING_SPEED_MPS,
+    ego_footprints,
+    footprints,
+    make_transform,
+    rectangles_overlap,
+    rot_z,
+)
 from model.data.world.layout import (
     CURB_HEIGHT,
     CurbStrip,
@@ -32,17 +41,11 @@ from model.data.world.layout import (
     WalkPath,
     make_layout,
     prune_props,
-    rectangles_overlap,
 )
 from model.data.world.state import AgentSpec, AgentState, WorldState
 
 DT_S = 0.2  # simulation step
 EXTRA_HORIZON_S = 10.0  # simulated beyond the logged scene, for closed-loop runs that go on a little
-
-# The ego (nuScenes' Renault Zoe): footprint and where its box centre sits ahead of the ego origin
-# (the rear axle).
-EGO_SIZE_LWH = (4.08, 1.85, 1.56)
-EGO_CENTER_X = 1.30
 
 _A_LAT = 2.2  # m/s^2 comfortable lateral acceleration in curves and turns
 _B_COMFORT = 2.0  # m/s^2 planned braking for curves
@@ -710,23 +713,6 @@ def _walk_track(
 # Collisions
 
 
-def footprints(xy: np.ndarray, yaw: np.ndarray, length: float, width: float) -> np.ndarray:
-    """(T, 4, 2) rectangle corners of a box moving through (T, 2) centres and (T,) headings."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    fwd = np.stack([c, s], axis=-1)[:, None] * (length / 2)
-    left = np.stack([-s, c], axis=-1)[:, None] * (width / 2)
-    signs_f = np.array([-1, 1, 1, -1])[None, :, None]
-    signs_l = np.array([-1, -1, 1, 1])[None, :, None]
-    return xy[:, None] + signs_f * fwd + signs_l * left
-
-
-def ego_footprints(ego: Track, margin: float = 0.0) -> np.ndarray:
-    """(T, 4, 2) the ego's footprint along its track."""
-    c, s = np.cos(ego.yaw), np.sin(ego.yaw)
-    center = ego.xy + EGO_CENTER_X * np.stack([c, s], axis=1)
-    return footprints(center, ego.yaw, EGO_SIZE_LWH[0] + 2 * margin, EGO_SIZE_LWH[1] + 2 * margin)
-
-
 def agent_footprints(agent: ScriptedAgent, margin: float = 0.0) -> np.ndarray:
     """(T, 4, 2) an agent's footprint along its track."""
     l, w, _ = agent.spec.size_lwh
@@ -737,7 +723,7 @@ def first_ego_contact(
     ego: Track, agents: tuple[ScriptedAgent, ...] | list[ScriptedAgent], margin: float = 0.0
 ) -> tuple[int, int] | None:
     """(step, agent index) of the first overlap between the ego's and an agent's footprints, or None."""
-    ego_fp = ego_footprints(ego, margin)
+    ego_fp = ego_footprints(ego.xy, ego.yaw, margin)
     first: tuple[int, int] | None = None
     for i, agent in enumerate(agents):
         steps = min(len(ego_fp), len(agent.track.xy))

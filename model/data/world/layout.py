@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from model.data.geometry import rectangles_overlap
 from model.data.world.state import GroundPolygon, LaneLine, Layout, Prop
 
 CURB_HEIGHT = 0.15  # metres; sidewalks are raised by this much
@@ -176,20 +177,6 @@ def rectangle(center: np.ndarray, length: float, width: float, yaw: float) -> np
     fwd, left = np.array([c, s]) * length / 2, np.array([-s, c]) * width / 2
     center = np.asarray(center, dtype=np.float64)
     return np.stack([center - fwd - left, center + fwd - left, center + fwd + left, center - fwd + left])
-
-
-def rectangles_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
-    """Separating-axis test for batches of rectangles: (..., 4, 2) and (..., 4, 2) -> (...) bool."""
-    a, b = np.asarray(corners_a), np.asarray(corners_b)
-    a, b = np.broadcast_arrays(a, b)
-    overlap = np.ones(a.shape[:-2], dtype=bool)
-    for poly in (a, b):
-        for i in (0, 1):  # two edge directions per rectangle
-            edge = poly[..., i + 1, :] - poly[..., i, :]
-            axis = np.stack([-edge[..., 1], edge[..., 0]], axis=-1)[..., None, :]  # (..., 1, 2)
-            pa, pb = np.sum(a * axis, axis=-1), np.sum(b * axis, axis=-1)  # (..., 4)
-            overlap &= (pa.max(-1) > pb.min(-1)) & (pb.max(-1) > pa.min(-1))
-    return overlap
 
 
 def point_in_polygon(points_xy: np.ndarray, polygon_xy: np.ndarray) -> np.ndarray:

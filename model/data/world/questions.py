@@ -38,10 +38,13 @@ from model.data.geometry import (
     VIEW_NAMES,
     ViewSectors,
     box_corners,
+    ego_footprints,
+    footprints,
     in_bev_range,
     invert_transform,
     is_moving,
     project_points,
+    rectangles_overlap,
     transform_points,
 )
 from model.data.sample import CAMERA_NAMES, Box3D, CameraView, DataError, Sample
@@ -109,8 +112,6 @@ IN_PATH_MIN_SPEED = 4.0  # m/s: a stopped ego still "moves towards" what is ahea
 IN_PATH_MARGIN_LW = (0.3, 0.6)  # metres added to an object's half length / half width for "in the path"
 COLLISION_MARGIN = 0.2  # metres added to half sizes: "High" collision probability
 NEAR_MISS_MARGIN = 1.0  # metres: "Medium"
-# nuScenes' ego (Renault Zoe): 4.08 x 1.85 m; its origin is the rear axle, 1.29 m behind the box centre.
-EGO_LENGTH, EGO_WIDTH, EGO_CENTER_X = 4.08, 1.85, 1.29
 LANE_WIDTH = 3.5
 TURN_RADIUS = 8.0
 STOPPED_SPEED = 0.5  # m/s: below this the ego counts as not moving
@@ -557,33 +558,6 @@ def ego_rollout(action: str, speed: float, yaw_rate: float) -> np.ndarray:
     raise ValueError(f"unknown action {action!r}")
 
 
-def rects_overlap(a_xy, a_yaw, a_half, b_xy, b_yaw, b_half) -> np.ndarray:
-    """Separating-axis test for oriented rectangles; all arguments broadcast ((..., 2) xy/half, (...) yaw)."""
-    a_axes = np.stack(
-        [np.stack([np.cos(a_yaw), np.sin(a_yaw)], -1), np.stack([-np.sin(a_yaw), np.cos(a_yaw)], -1)]
-    )
-    b_axes = np.stack(
-        [np.stack([np.cos(b_yaw), np.sin(b_yaw)], -1), np.stack([-np.sin(b_yaw), np.cos(b_yaw)], -1)]
-    )
-    d = b_xy - a_xy
-    separated = np.zeros(np.broadcast_shapes(d.shape[:-1], np.shape(a_yaw), np.shape(b_yaw)), dtype=bool)
-    for axis in (*a_axes, *b_axes):  # each (..., 2)
-        reach = sum(
-            half[..., k] * np.abs(np.sum(axes[k] * axis, axis=-1))
-            for axes, half in ((a_axes, a_half), (b_axes, b_half))
-            for k in range(2)
-        )
-        separated |= np.abs(np.sum(d * axis, axis=-1)) > reach
-    return ~separated
-
-
-def _ego_footprint(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3) rear-axle poses -> (T, 2) footprint centres and (T,) yaw."""
-    yaw = poses[:, 2]
-    centers = poses[:, :2] + EGO_CENTER_X * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
-    return centers, yaw
-
-
 @dataclass(frozen=True)
 class ObjectSafety:
     in_path: bool  # in the ego's moving direction within IN_PATH_HORIZON_S
@@ -600,35 +574,29 @@ def object_safety(
     centers = np.array([o.xy for o in objects])  # (N, 2)
     velocities = np.nan_to_num(np.array([o.box.velocity_ego[:2] for o in objects]))  # (N, 2)
     yaws = np.array([o.box.yaw_ego for o in objects])  # (N,)
-    halves = np.array([o.box.size_lwh[:2] / 2 for o in objects])  # (N, 2)
+    sizes_lw = np.array([o.box.size_lwh[:2] for o in objects])  # (N, 2)
     object_xy = centers[:, None] + velocities[:, None] * _TIMES[None, :, None]  # (N, T, 2)
-    ego_half = np.array([EGO_LENGTH / 2, EGO_WIDTH / 2])
+
+    def object_footprints(xy: np.ndarray, margin_lw: tuple[float, float]) -> np.ndarray:
+        """(N, K, 2) centres -> (N, K, 4, 2) the objects' boxes with ``margin_lw`` added to each side."""
+        grown = sizes_lw + 2 * np.asarray(margin_lw)  # (N, 2)
+        return footprints(xy, yaws[:, None], grown[:, :1], grown[:, 1:])
 
     def hits(action: str, margin: float) -> np.ndarray:  # (N,) bool
-        ego_xy, ego_yaw = _ego_footprint(ego_rollout(action, motion.speed, motion.yaw_rate))
-        overlap = rects_overlap(
-            ego_xy[None], ego_yaw[None], ego_half, object_xy, yaws[:, None], halves[:, None] + margin
-        )
-        return overlap.any(axis=1)
+        poses = ego_rollout(action, motion.speed, motion.yaw_rate)  # (T, 3) rear-axle x, y, yaw
+        ego_fp = ego_footprints(poses[:, :2], poses[:, 2])  # (T, 4, 2)
+        return rectangles_overlap(ego_fp[None], object_footprints(object_xy, (margin, margin))).any(axis=1)
 
     colliding = {action: hits(action, COLLISION_MARGIN) for action in ACTIONS}
     near_miss = hits("keep", NEAR_MISS_MARGIN)
 
     # In the path: the object's track over the next seconds crosses the ground the ego would sweep if it
     # kept going along its lane (at walking pace at least), whenever that happens.
-    path_xy, path_yaw = _ego_footprint(
-        ego_rollout("keep", max(motion.speed, IN_PATH_MIN_SPEED), motion.yaw_rate)
-    )
+    path = ego_rollout("keep", max(motion.speed, IN_PATH_MIN_SPEED), motion.yaw_rate)
+    path_fp = ego_footprints(path[:, :2], path[:, 2])  # (T, 4, 2)
     steps = _TIMES <= IN_PATH_HORIZON_S + 1e-9
-    track_xy = object_xy[:, steps]  # (N, M, 2)
-    in_path = rects_overlap(
-        path_xy[None, None],  # (1, 1, T, 2)
-        path_yaw[None, None],
-        ego_half,
-        track_xy[:, :, None],  # (N, M, 1, 2)
-        yaws[:, None, None],
-        (halves + np.array(IN_PATH_MARGIN_LW))[:, None, None],
-    ).any(axis=(1, 2))
+    track_fp = object_footprints(object_xy[:, steps], IN_PATH_MARGIN_LW)  # (N, M, 4, 2)
+    in_path = rectangles_overlap(path_fp[None, None], track_fp[:, :, None]).any(axis=(1, 2))  # over (M, T)
     in_path |= np.array([o.box.instance_token in hazard_instances for o in objects])
     in_path &= centers[:, 0] > 0
 

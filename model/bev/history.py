@@ -1,0 +1,188 @@
+"""The encoder's temporal input, written once: training, evaluation, the closed loop and the viewer all
+encode a key frame through these functions, so they cannot drift apart.
+
+The rule (BEVFormer's ``obtain_history_bev`` with a queue of one): the previous key frame's BEV is
+computed from that frame's own images, *without* history, in eval mode and without gradients
+(:func:`history_bev`); the current frame is then encoded with it, aligned by the ego motion between the
+two frames (``T_prev_ego_from_cur_ego``). A frame without a previous key frame (a scene's first) is
+encoded without history. Image-token models read the current images only and never take history.
+
+Three ways of using the rule, by what the caller has:
+
+- :func:`encode_items`: a batch of split items, in the encoder's current mode and grad mode (training);
+- :class:`FrozenBev`: a frozen encoder's features per sample token, computed once (align, plan,
+  open-loop evaluation);
+- :class:`KeyFrameBev`: one BevLM's BEV per sample token with an LRU of the no-history BEVs (the viewer's
+  worker and the QA evaluation), so stepping through a scene encodes each frame's own BEV once.
+
+The closed loop, which renders its frames instead of reading them, calls :func:`history_bev` itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+
+import torch
+from torch import Tensor, nn
+
+from model.bev.encoder import BevEncoder
+from model.bev.inputs import CameraBatch, ego_motion, samples_to_batch
+from model.data.sample import Sample
+from model.data.split import SplitItem, TrainSplit
+
+
+@contextlib.contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    """``module`` in eval mode for the block, then back to the mode it had."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
+
+
+@torch.no_grad()
+def history_bev(encoder: nn.Module, batch: CameraBatch) -> Tensor:
+    """(B, C, rows, cols) a frame's BEV as the *next* frame's temporal input: its own images, no history,
+    eval mode, no gradients."""
+    with eval_mode(encoder):
+        return encoder(batch)
+
+
+def encode_items(
+    encoder: BevEncoder,
+    split: TrainSplit,
+    items: list[SplitItem],
+    image_hw: tuple[int, int],
+    history: bool,
+    device: torch.device,
+) -> Tensor:
+    """BEV features (B, C, rows, cols) of ``items`` in the encoder's current mode and grad mode.
+
+    With ``history``, items with a previous key frame take its :func:`history_bev` aligned by ego
+    motion; the items with and without one are encoded as two batches."""
+    samples = [split.sample(item.token) for item in items]
+    if not history:
+        return encoder(samples_to_batch(samples, image_hw).to(device))
+    with_prev = [i for i, item in enumerate(items) if item.prev_token is not None]
+    without = [i for i, item in enumerate(items) if item.prev_token is None]
+    out: list[Tensor | None] = [None] * len(items)
+    if without:
+        bev = encoder(samples_to_batch([samples[i] for i in without], image_hw).to(device))
+        for j, i in enumerate(without):
+            out[i] = bev[j]
+    if with_prev:
+        prevs = [split.sample(items[i].prev_token) for i in with_prev]  # type: ignore[arg-type]
+        prev_bev = history_bev(encoder, samples_to_batch(prevs, image_hw).to(device))  # (b, C, rows, cols)
+        motion = torch.stack([ego_motion(p, samples[i]) for p, i in zip(prevs, with_prev, strict=True)])
+        bev = encoder(
+            samples_to_batch([samples[i] for i in with_prev], image_hw).to(device),
+            prev_bev=prev_bev,
+            T_prev_ego_from_cur_ego=motion.to(device),
+        )
+        for j, i in enumerate(with_prev):
+            out[i] = bev[j]
+    return torch.stack(out)  # type: ignore[arg-type]
+
+
+def encode_image_items(
+    encoder: BevEncoder,
+    split: TrainSplit,
+    items: list[SplitItem],
+    image_hw: tuple[int, int],
+    device: torch.device,
+) -> Tensor:
+    """The coarsest FPN level (B, 6, C, h, w) of ``items``' cameras: what image tokens are made of
+    (``BevLM.encode`` for image tokens). The backbone reads the current images only: no history."""
+    samples = [split.sample(item.token) for item in items]
+    return encoder.image_features(samples_to_batch(samples, image_hw).to(device).images)[-1]
+
+
+class FrozenBev:
+    """A frozen encoder's BEV per sample token, computed once (eval mode, no grad) and kept. With
+    ``image_tokens`` it keeps the image-token features instead (:func:`encode_image_items`), so either
+    kind feeds ``BevLM.tokens``."""
+
+    def __init__(
+        self,
+        encoder: BevEncoder,
+        split: TrainSplit,
+        image_hw: tuple[int, int],
+        history: bool,
+        device: torch.device,
+        cache: bool,
+        image_tokens: bool = False,
+    ):
+        self.encoder, self.split, self.device, self.cache = encoder, split, device, cache
+        self.image_hw, self.history, self.image_tokens = image_hw, history, image_tokens
+        self._store: dict[str, Tensor] = {}
+
+    def _encode(self, items: list[SplitItem]) -> Tensor:
+        if self.image_tokens:
+            return encode_image_items(self.encoder, self.split, items, self.image_hw, self.device)
+        return encode_items(self.encoder, self.split, items, self.image_hw, self.history, self.device)
+
+    @torch.no_grad()
+    def get(self, items: list[SplitItem]) -> Tensor:
+        missing = [item for item in items if item.token not in self._store]
+        if missing:
+            with eval_mode(self.encoder):
+                bev = self._encode(missing)
+            if not self.cache:
+                fresh = {item.token: bev[j] for j, item in enumerate(missing)}
+                return torch.stack([fresh[item.token] for item in items])
+            for j, item in enumerate(missing):
+                self._store[item.token] = bev[j]
+        return torch.stack([self._store[item.token] for item in items])
+
+
+class KeyFrameBev:
+    """One BevLM's encoder features of single key frames by sample token, with the history rule.
+
+    ``encode`` is ``BevLM.encode`` (BEV features, or image features for image tokens), ``encoder`` the
+    module it runs (for :func:`history_bev`), ``load_sample`` reads a sample by token. The no-history
+    BEVs are kept in an LRU of ``max_entries`` (None: unbounded), since the next frame needs this one's.
+    Not thread-safe: one caller thread (the viewer's model worker, the evaluation loop)."""
+
+    def __init__(
+        self,
+        encode: Callable[..., Tensor],
+        encoder: nn.Module,
+        load_sample: Callable[[str], Sample],
+        image_hw: tuple[int, int],
+        history: bool,
+        max_entries: int | None = None,
+    ) -> None:
+        self._encode, self._encoder, self._load = encode, encoder, load_sample
+        self.image_hw, self.history, self.max_entries = image_hw, history, max_entries
+        self._own: OrderedDict[str, Tensor] = OrderedDict()
+
+    @torch.no_grad()
+    def features(self, sample: Sample) -> Tensor:
+        """(1, C, rows, cols) BEV of ``sample`` (image tokens: (1, 6, C, h, w) image features)."""
+        batch = samples_to_batch([sample], self.image_hw)
+        if self.history and sample.prev_token:
+            prev = self._load(sample.prev_token)
+            return self._encode(
+                batch, prev_bev=self.own(prev), T_prev_ego_from_cur_ego=ego_motion(prev, sample)
+            )
+        if self.history:
+            return self.own(sample, batch)
+        return self._encode(batch)
+
+    def own(self, sample: Sample, batch: CameraBatch | None = None) -> Tensor:
+        """(1, C, rows, cols) ``sample``'s :func:`history_bev`, cached."""
+        hit = self._own.get(sample.token)
+        if hit is not None:
+            self._own.move_to_end(sample.token)
+            return hit
+        bev = history_bev(
+            self._encoder, batch if batch is not None else samples_to_batch([sample], self.image_hw)
+        )
+        self._own[sample.token] = bev
+        while self.max_entries is not None and len(self._own) > self.max_entries:
+            self._own.popitem(last=False)
+        return bev

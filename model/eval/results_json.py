@@ -1,0 +1,279 @@
+"""results.json: a run's raw numbers, settings and claims as JSON.
+
+Every number is finite or null, and every null comes with a reason beside it (``numbers``), so a
+reader never has to guess whether a value was not run, undefined on this data, or zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from model.data.drivelm import iter_qa
+from model.eval.claims import all_claims, verdict
+from model.eval.ego3d_eval import Ego3DScores
+from model.eval.language import DriveLMScores, LanguageScores
+from model.eval.metrics import BinaryScores, ExistenceReport
+from model.eval.options import EvalOptions
+from model.eval.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
+from model.eval.sections import ModelFacts, Sections
+from model.eval.tables import CheckedClaim
+from model.lm.checkpoint import to_jsonable
+
+# ---------------------------------------------------------------------------------------------
+# Finite numbers, or null with a reason beside it
+
+
+NO_ITEMS = "undefined: no items to average on this run's data"
+
+
+def numbers(values: Mapping[str, float | int | None], reasons: Mapping[str, str] | None = None) -> dict:
+    """{key: finite number or None}, plus "null_reasons" {key: why} for every None."""
+    out: dict[str, Any] = {}
+    why: dict[str, str] = {}
+    for key, value in values.items():
+        if value is not None and math.isfinite(float(value)):
+            out[key] = value
+        else:
+            out[key] = None
+            why[key] = (reasons or {}).get(key, NO_ITEMS)
+    if why:
+        out["null_reasons"] = why
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# One section's scores
+
+
+def binary_json(scores: BinaryScores) -> dict:
+    return numbers(
+        {
+            "n": scores.n,
+            "tp": scores.tp,
+            "fp": scores.fp,
+            "tn": scores.tn,
+            "fn": scores.fn,
+            "invalid_yes": scores.invalid_yes,
+            "invalid_no": scores.invalid_no,
+            "accuracy": scores.accuracy,
+            "precision": scores.precision,
+            "recall": scores.recall,
+            "f1": scores.f1,
+        }
+    )
+
+
+def existence_json(report: ExistenceReport) -> dict:
+    return {
+        "overall": binary_json(report.overall),
+        "per_class": {c: binary_json(s) for c, s in report.per_class.items()},
+        **numbers({"average": report.average, "macro_accuracy": report.macro_accuracy}),
+    }
+
+
+def language_json(scores: LanguageScores, meteor_reason: str) -> dict:
+    return {"count": scores.count, **numbers(scores.as_dict(), {"METEOR": meteor_reason})}
+
+
+def drivelm_json(scores: DriveLMScores) -> dict:
+    skipped = scores.counts.get("skipped_by_graph", 0)
+    graph = (
+        f" ({skipped} QA skipped by the official graph rule: a frame's later QA counts only when every "
+        "coordinate in its question was matched in the frame's first answer)"
+    )
+    return {
+        **numbers(
+            {"accuracy": scores.accuracy, "match": scores.match, "gpt": scores.gpt},
+            {
+                "accuracy": "no tag-0 QA scored" + graph,
+                "match": "no tag-3 QA scored" + graph,
+                "gpt": "DriveLM's GPT score needs an online GPT model; not computed (nor the final score)",
+            },
+        ),
+        "language": None
+        if scores.language is None
+        else language_json(scores.language, "DriveLM's official language score has no METEOR"),
+        "counts": scores.counts,
+        **(
+            {"null_reasons": {"language": "no tag-2 QA in the test subset"}}
+            if scores.language is None
+            else {}
+        ),
+    }
+
+
+def ego3d_json(scores: Ego3DScores, facts: ModelFacts) -> dict:
+    return {
+        "accuracy": numbers(scores.accuracy),
+        "counts": scores.counts,
+        **numbers(
+            {
+                "mcq_average": scores.mcq_average,
+                "mcq_macro": scores.mcq_macro,
+                "distance_l1": scores.distance_l1,
+                "mcq_invalid": scores.mcq_invalid,
+                "distance_invalid": scores.distance_invalid,
+                "tokens": facts.tokens,
+                "encoder_params": facts.encoder_params,
+            },
+            {"distance_l1": "no numeric answer parsed (or no numeric item selected)"},
+        ),
+    }
+
+
+def l2_json(report: L2Report) -> dict:
+    return {
+        "at": numbers(
+            {str(t): v for t, v in report.at.items()},
+            dict.fromkeys(map(str, HORIZONS_S), "no plan reaches this horizon"),
+        ),
+        "average": numbers(
+            {str(t): v for t, v in report.average.items()},
+            dict.fromkeys(map(str, HORIZONS_S), "no plan reaches this horizon"),
+        ),
+        **numbers({"at_mean": report.at_mean, "average_mean": report.average_mean, "count": report.count}),
+    }
+
+
+def mean_std_json(value: MeanStd) -> dict:
+    return numbers({"mean": value.mean, "std": value.std, "n": value.n}, {"std": "fewer than two seeds"})
+
+
+def ncap_json(summary: NcapOverSeeds, runs: Sequence[ClosedLoopRun]) -> dict:
+    return {
+        "score": mean_std_json(summary.score),
+        "collision_rate": mean_std_json(summary.collision_rate),
+        **numbers({"mean_impact_speed": summary.mean_impact_speed}, {"mean_impact_speed": "no collisions"}),
+        "per_seed": {
+            str(seed): {
+                "score": s.score,
+                "collision_rate": s.collision_rate,
+                "per_type": {t: {"score": v[0], "collision_rate": v[1]} for t, v in s.per_type.items()},
+                "collisions": len(s.impact_speeds),
+            }
+            for seed, s in summary.per_seed.items()
+        },
+        "runs": len(runs),
+    }
+
+
+def claim_json(claim: CheckedClaim) -> dict:
+    out = {
+        "text": claim.claim.text,
+        "table": claim.claim.table,
+        "metric": claim.claim.metric,
+        "paper_rows": [claim.claim.a, claim.claim.b],
+        "paper": list(claim.paper),
+        "ours": None if claim.ours is None else [x if math.isfinite(x) else None for x in claim.ours],
+        "our_row": claim.row,
+        "verdict": verdict(claim),
+    }
+    reasons = {}
+    if claim.ours is None:
+        reasons["ours"] = "this run has no numbers for both rows (not run)"
+    elif not all(math.isfinite(x) for x in claim.ours):
+        reasons["ours"] = "a value is undefined on this run's data"
+    if claim.row is None:
+        reasons["our_row"] = "no row of this run mirrors the paper row"
+    if claim.unchecked is not None:
+        out["not_checked_because"] = claim.unchecked
+    out["difference_ci95"] = None if claim.difference_ci is None else list(claim.difference_ci)
+    out["within_noise"] = None if claim.settled is None else not claim.settled
+    if claim.difference_ci is None:
+        reasons["difference_ci95"] = "no paired per-item values for both rows"
+    if claim.settled is None:
+        reasons["within_noise"] = "no verdict or no interval"
+    if reasons:
+        out["null_reasons"] = reasons
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole document
+
+
+def settings_json(options: EvalOptions) -> dict:
+    settings = to_jsonable(options)
+    uncapped = [k for k, v in settings["caps"].items() if v is None]
+    if uncapped:
+        settings["caps"]["null_reasons"] = dict.fromkeys(uncapped, "no cap: every item of the split")
+    return settings
+
+
+def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> dict:
+    meteor_reason = "skipped (--quick or Caps.meteor=False)"
+    qa = s.qa
+    return {
+        "meta": dict(meta),
+        "settings": settings_json(options),
+        "not_run": {
+            "qa": qa.missing,
+            "open_loop": s.open_loop.missing,
+            "closed_loop": s.closed_loop.missing,
+        },
+        "models": {n: to_jsonable(f) for n, f in qa.facts.items()},
+        "existence": {
+            "questions": len(s.existence.questions),
+            "filter": {
+                "parsed": s.val_existence.parsed,
+                "kept": s.val_existence.kept,
+                "dropped_contradicted": s.val_existence.dropped_contradicted,
+                "dropped_undetermined": s.val_existence.dropped_undetermined,
+            },
+            "baselines_fit": None
+            if qa.fit is None
+            else {
+                "train_questions": qa.fit.train_questions,
+                "train_samples": qa.fit.train_samples,
+                "detection_threshold": qa.fit.detection_threshold,
+                "probe": dataclasses.asdict(qa.fit.probe_config),
+                "majority": qa.fit.majority.answers,
+                "train_accuracy": {b.value: a for b, a in qa.fit.train_accuracy.items()},
+            },
+            "reports": {n: existence_json(r) for n, r in s.existence.reports.items()},
+            **(
+                {"null_reasons": {"baselines_fit": qa.missing.get("baselines", "not run")}}
+                if qa.fit is None
+                else {}
+            ),
+        },
+        "language": {
+            "questions": len(s.language.questions),
+            "scores": {n: language_json(x, meteor_reason) for n, x in s.language.scores.items()},
+        },
+        "drivelm": {
+            "test_qa": sum(1 for _ in iter_qa(s.drivelm.test)),
+            "scores": {n: drivelm_json(x) for n, x in s.drivelm.scores.items()},
+        },
+        "ego3d": {
+            "items": len(s.ego3d.items),
+            "scores": {n: ego3d_json(x, qa.facts[n]) for n, x in s.ego3d.scores.items()},
+            "answers": {
+                n: [
+                    {"category": i.category, "question": i.question, "answer": i.answer, "prediction": t}
+                    for i, t in zip(s.ego3d.items, texts, strict=True)
+                ]
+                for n, texts in s.ego3d.texts.items()
+            },
+        },
+        "open_loop": {
+            n: {
+                "l2": l2_json(r),
+                "collision_at": numbers({str(t): v for t, v in s.open_loop.collision_at[n].items()}),
+                "collision_average": numbers(
+                    {str(t): v for t, v in s.open_loop.collision_average[n].items()}
+                ),
+                "samples": s.open_loop.samples[n],
+            }
+            for n, r in s.open_loop.l2.items()
+        },
+        "closed_loop": {
+            "config": s.closed_loop.config,
+            "models": {n: ncap_json(x, s.closed_loop.runs[n]) for n, x in s.closed_loop.summaries.items()},
+        },
+        "claims": [claim_json(c) for c in all_claims(s)],
+        "timings_s": dict(meta.get("timings_s", {})),
+    }
