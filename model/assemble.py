@@ -8,6 +8,7 @@ a checkpoint means the same network everywhere:
   frozen LLM, shaped from a ModelConfig (training builds its stages with them);
 - :func:`load_bevlm`: a checkpoint's BEVLM on a given LLM, loaded strictly, with the heads it carries;
 - :func:`load_planner`: a checkpoint's encoder and planning head only (planning never needs the LLM);
+- :func:`load_detector`: a checkpoint's encoder and detection head only;
 - :func:`checkpoint_model_config` / :func:`checkpoint_planner_config`: what a checkpoint says it is.
 
 Checkpoint files are ``model.lm.checkpoint`` directories (safetensors + config.json, the LLM referenced
@@ -17,6 +18,7 @@ naming the directory and the reason; nothing here falls back to random weights.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -186,23 +188,57 @@ class PlanningModel:
         return self.planner.config
 
 
+def _encoder_and_head(
+    checkpoint: Path,
+    head_name: str,
+    build_head: Callable[[CheckpointInfo, ModelConfig], nn.Module],
+    why: str,
+    hint: str = "",
+) -> tuple[BevEncoder, nn.Module, ModelConfig]:
+    """A checkpoint's encoder and one head, loaded strictly and alone (no LLM), in eval mode on the CPU."""
+    info = read_checkpoint_info(checkpoint)
+    missing = [m for m in ("encoder", head_name) if m not in info.modules]
+    if missing:
+        raise CheckpointError(
+            f"{checkpoint}: {why} needs modules ['encoder', {head_name!r}], it lacks {missing} "
+            f"(it holds {list(info.modules)}{hint})"
+        )
+    config = checkpoint_model_config(info)
+    encoder, head = BevEncoder(config.encoder), build_head(info, config)
+    load_checkpoint(checkpoint, {"encoder": encoder, head_name: head}, subset=True)
+    return encoder.eval(), head.eval(), config
+
+
 def load_planner(checkpoint: Path, device: torch.device | str = "cpu") -> PlanningModel:
     """Encoder + planner of a ``plan`` stage artifact; its other modules (and the LLM) are not loaded."""
     checkpoint = Path(checkpoint)
-    info = read_checkpoint_info(checkpoint)
-    missing = [m for m in ("encoder", "planner") if m not in info.modules]
-    if missing:
-        raise CheckpointError(
-            f"{checkpoint}: a planning evaluation needs modules ['encoder', 'planner'], it lacks {missing} "
-            f"(it holds {list(info.modules)}; train the plan stage on it first)"
-        )
-    config = checkpoint_model_config(info)
-    encoder = BevEncoder(config.encoder)
-    planner = PlannerHead(checkpoint_planner_config(info))
-    load_checkpoint(checkpoint, {"encoder": encoder, "planner": planner}, subset=True)
-    encoder.to(device).eval()
-    planner.to(device).eval()
-    return PlanningModel(encoder, planner, config, checkpoint)
+    encoder, planner, config = _encoder_and_head(
+        checkpoint,
+        "planner",
+        lambda info, _: PlannerHead(checkpoint_planner_config(info)),
+        "a planning evaluation",
+        "; train the plan stage on it first",
+    )
+    return PlanningModel(encoder.to(device), planner.to(device), config, checkpoint)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True, eq=False)  # holds modules: compare by identity
+class DetectorModel:
+    """A checkpoint's encoder and detection head, in eval mode, with the model config they came with."""
+
+    encoder: BevEncoder
+    head: DetectionHead
+    model: ModelConfig
+    source: Path
+
+
+def load_detector(checkpoint: Path, device: torch.device | str = "cpu") -> DetectorModel:
+    """Encoder + detection head of any stage's artifact."""
+    checkpoint = Path(checkpoint)
+    encoder, head, config = _encoder_and_head(
+        checkpoint, "detection", lambda _, model: DetectionHead(model.detection), "detection"
+    )
+    return DetectorModel(encoder.to(device), head.to(device), config, checkpoint)  # type: ignore[arg-type]
 
 
 def saved_llm_name(info: CheckpointInfo) -> str:

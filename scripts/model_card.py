@@ -61,6 +61,30 @@ def _budget(config: dict) -> str:
     return ", ".join(f"{s} {config[s]['loop']['epochs']:g} epoch(s)" for s in stages if s in config)
 
 
+def _additions(config: dict) -> list[str]:
+    """What this training adds to the paper's path (encoder -> downsampler -> projector -> frozen LLM)."""
+    out = []
+    detection = config["model"].get("detection", {})
+    if detection.get("occupancy_weight", 0.0) > 0:
+        out.append(
+            "- a dense BEV occupancy branch on the detection head (ten classes and motion, binary "
+            f"cross-entropy, weight {detection['occupancy_weight']:g})"
+        )
+    for stage in ("align", "distill"):
+        section = config.get(stage, {})
+        if section.get("answer_loss", "per_token") == "per_qa":
+            out.append(f"- {stage}: the answer loss averaged per QA, not per token")
+        if section.get("balance_yes_no", False):
+            out.append(f"- {stage}: as many Yes as No answers among each sample's yes/no QA")
+    z = config["model"]["encoder"]["grid"].get("z_range")
+    if z is not None and list(z) != [-5.0, 3.0]:
+        out.append(
+            f"- pillar heights z in [{z[0]:g}, {z[1]:g}] m of the ego frame (road at z = 0), where "
+            "BEVFormer's [-5, 3] is a LiDAR-frame range"
+        )
+    return ["## Beside the paper's path", "", *out, ""] if out else []
+
+
 def model_card(directory: Path) -> str:
     config = json.loads((directory / "config.json").read_text(encoding="utf-8"))
     prov = config["config"]["provenance"]
@@ -98,6 +122,7 @@ def model_card(directory: Path) -> str:
         f"channels on a {config['config']['model']['encoder']['grid']['rows']}x"
         f"{config['config']['model']['encoder']['grid']['cols']} BEV grid.",
         "",
+        *_additions(config["config"]),
         *_distillation_delta(chain),
         "## Validation figures (each stage's own validation, on the val split)",
         "",

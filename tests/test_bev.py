@@ -13,6 +13,7 @@ import torch
 
 from model.bev.backbone import BackboneConfig, ImageBackbone
 from model.bev.detection import (
+    OCCUPANCY_CHANNELS,
     DetectionConfig,
     DetectionHead,
     DetectionOutput,
@@ -420,11 +421,14 @@ def test_seeded_construction_and_forward_are_deterministic() -> None:
 def _box(cls: str, center: tuple[float, float, float], yaw: float, velocity: tuple[float, float]) -> Box3D:
     category = {
         "car": "vehicle.car", "pedestrian": "human.pedestrian.adult", "truck": "vehicle.truck",
-        "traffic_cone": "movable_object.trafficcone", "animal": "animal",
+        "traffic_cone": "movable_object.trafficcone", "animal": "animal", "bus": "vehicle.bus.rigid",
     }[cls]  # fmt: skip
-    size = {"car": (4.5, 1.9, 1.6), "pedestrian": (0.7, 0.6, 1.8), "truck": (8.0, 2.6, 3.2)}.get(
-        cls, (0.4, 0.4, 1)
-    )
+    size = {
+        "car": (4.5, 1.9, 1.6),
+        "pedestrian": (0.7, 0.6, 1.8),
+        "truck": (8.0, 2.6, 3.2),
+        "bus": (11.5, 2.55, 3.2),
+    }.get(cls, (0.4, 0.4, 1))
     return Box3D(
         token=f"{cls}-{center}", center_ego=np.array(center), size_lwh=np.array(size), yaw_ego=yaw,
         category=category, attributes=(), velocity_ego=np.array(velocity), instance_token=cls,
@@ -468,6 +472,37 @@ def test_detection_targets_decode_round_trip() -> None:
     worse = detection_loss(blank, targets, config)
     assert losses.heatmap < worse.heatmap and worse.regression > 0
     assert torch.isclose(worse.total, worse.heatmap + worse.regression)
+
+
+def test_occupancy_branch_paints_footprints_and_is_optional() -> None:
+    grid = BevGrid(rows=50, cols=50)  # 2.048 m cells
+    plain = DetectionHead(DetectionConfig(grid=grid, in_channels=8, head_channels=8))
+    assert plain.occupancy is None and plain(torch.zeros(1, 8, 50, 50)).occupancy is None
+    assert not any(k.startswith("occupancy") for k in plain.state_dict())  # old checkpoints load as before
+
+    config = DetectionConfig(grid=grid, in_channels=8, head_channels=8, occupancy_weight=1.0)
+    bus = _box("bus", (10.0, 0.0, 1.5), 0.0, (5.0, 0.0))  # 11.5 x 2.55 m, moving
+    cone = _box("traffic_cone", (-20.0, 8.0, 0.3), 0.0, (0.0, 0.0))  # smaller than a cell
+    targets = build_targets([(bus, cone)], config)
+    occ = targets.occupancy[0]  # (11, 50, 50)
+    assert occ.shape == (len(OCCUPANCY_CHANNELS), 50, 50)
+    bus_cells = occ[DETECTION_CLASSES.index("bus")]
+    rows, cols = torch.nonzero(bus_cells, as_tuple=True)
+    xs, ys = grid.cell_to_ego(rows.numpy(), cols.numpy())
+    # Cell centres every 2.048 m: 6 along the bus, 2 across it (at y = ±1.02, inside its half width).
+    assert len(rows) == 12 and np.all(np.abs(xs - 10.0) <= 5.75) and np.all(np.abs(ys) <= 1.275)
+    assert int(occ[DETECTION_CLASSES.index("traffic_cone")].sum()) == 1  # its centre cell
+    assert torch.equal(occ[-1], bus_cells)  # only the bus moves
+
+    head = DetectionHead(config)
+    pred = head(torch.zeros(1, 8, 50, 50))
+    assert pred.occupancy is not None and pred.occupancy.shape == (1, 11, 50, 50)
+    blank = detection_loss(pred, targets, config)
+    perfect = DetectionOutput(pred.heatmap, pred.regression, (targets.occupancy * 2 - 1) * 20.0)
+    better = detection_loss(perfect, targets, config)
+    assert blank.occupancy is not None and better.occupancy is not None
+    assert better.occupancy < 1e-6 < blank.occupancy
+    assert torch.isclose(blank.total, blank.heatmap + blank.regression + blank.occupancy)
 
 
 def test_decode_suppresses_neighbours_and_thresholds() -> None:

@@ -33,6 +33,7 @@ from model.eval.rows import downsampling_rows, ego3d_rows, existence_rows, table
 from model.eval.run import EvalError, checkpoint_problem, write_results
 from model.eval.sections import (
     ClosedLoopSection,
+    DetectionSection,
     DriveLMSection,
     Ego3DSection,
     ExistenceSection,
@@ -101,6 +102,30 @@ def test_quick_writes_every_file(quick):
     )
     # No temporary or previous folder is left beside the results.
     assert sorted(p.name for p in out.parent.iterdir() if p.name.startswith(".")) == []
+
+
+@pytest.mark.slow
+def test_quick_scores_detection_with_the_devkit(quick):
+    out, cache, _ = quick
+    detection = json.loads((out / "results.json").read_text())["detection"]
+    gt = detection["ground_truth_as_prediction"]
+    present = [c for c, ap in gt["class_ap"].items() if ap > 0]
+    assert present and all(gt["class_ap"][c] == pytest.approx(1.0) for c in present)
+    assert gt["mAP"] == pytest.approx(len(present) / 10)  # the devkit averages over all ten classes
+    val_tokens = {item.token for item in TrainSplit(cache / "val").items}
+    for name in ("baseline", "distilled"):
+        assert 0.0 <= detection["models"][name]["mAP"] <= 1.0
+        submission = json.loads((out / f"detection_{name}.json").read_text())
+        assert set(submission["results"]) == val_tokens  # every key frame, as the devkit requires
+        boxes = [b for bs in submission["results"].values() for b in bs]
+        assert boxes and {"translation", "size", "rotation", "velocity", "attribute_name"} <= set(boxes[0])
+    assert "### Detection (nuScenes metrics)" in (out / "tables.md").read_text()
+    headline = json.loads((out / "results.json").read_text())["headline"]
+    assert set(headline["detection_map"]) == {"baseline", "distilled"}
+    assert headline["detection_map"]["distilled"] == detection["models"]["distilled"]["mAP"]
+    assert {"baseline", "distilled", "majority", "probe", "detection_rule"} <= set(headline["existence_avg"])
+    lo, hi = headline["existence_ci_vs_majority"]["distilled"]
+    assert lo <= headline["existence_avg"]["distilled"] - headline["existence_avg"]["majority"] <= hi
 
 
 @pytest.mark.slow
@@ -339,6 +364,7 @@ def _empty_sections() -> Sections:
         language=LanguageSection([], {}, {}, meteor=False),
         drivelm=DriveLMSection(DriveLMFile({}), {}, {}),
         ego3d=Ego3DSection([], {}, {}),
+        detection=DetectionSection("none", {}, None, {}, {}),
         open_loop=OpenLoopSection({}, {}, {}, {}, {}),
         closed_loop=ClosedLoopSection({}, {}, {}, {}),
         projector_note="",
@@ -368,7 +394,9 @@ def test_closed_loop_claims_pair_runs_by_scenario_and_seed():
     frontal = 4 * (1 - 2 / 10) - 4 * (1 - 8 / 10)  # score gain on each frontal run
     assert raises.ours[0] - raises.ours[1] == pytest.approx(frontal / 3)  # one type of three
     lo, hi = raises.difference_ci
-    assert 0 < lo <= frontal / 3 <= hi <= frontal and raises.agrees and raises.settled
+    # The interval resamples the six variants, not the 18 runs (a variant's seeds share its layout):
+    # some resamples hold neither frontal variant, so the gain is not settled on this little evidence.
+    assert lo == 0.0 and frontal / 3 <= hi <= frontal and raises.agrees and raises.settled is False
     assert checked["A random auxiliary VQA head lowers the NeuroNCAP score"].difference_ci is None  # not run
 
 

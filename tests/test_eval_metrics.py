@@ -16,7 +16,7 @@ from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES, Box3D, CameraView, DataError, Sample
 from model.data.world.questions import QUESTION_STATUSES, existence_question, make_drivelm_scene
 from model.eval import language
-from model.eval.ego3d_eval import ego3d_scores, parse_choice, parse_distance
+from model.eval.ego3d_eval import ego3d_scores, parse_choice, parse_distance, unparsed_distance_error
 from model.eval.existence import (
     VIEWS,
     ExistenceQuery,
@@ -423,7 +423,11 @@ def test_ego3d_scores_hand_case():
     assert scores.mcq_average == pytest.approx(3 / 4) and scores.mcq_macro == pytest.approx((2 / 3 + 1) / 2)
     assert scores.mcq_invalid == 1 and scores.distance_invalid == 1
     assert scores.mcq_correct == (True, True, False, True)  # MCQ items in order; its mean is mcq_average
-    assert scores.distance_l1 == pytest.approx((1.5 + 3.0) / 2)
+    # "far" names no number: it counts as the worst answer in range, 144.8 - 9 m off.
+    worst = unparsed_distance_error(9.0)
+    assert worst == pytest.approx(2 * 51.2 * math.sqrt(2) - 9.0)
+    assert scores.distance_errors == pytest.approx((1.5, 3.0, worst))
+    assert scores.distance_l1 == pytest.approx((1.5 + 3.0 + worst) / 3)
     assert parse_choice("d", loc) is None  # letters are capitals, as the benchmark writes them
     assert parse_choice("left.", loc) == "D" and parse_distance("-3.5 m") == -3.5
 
@@ -572,8 +576,24 @@ def test_paired_bootstrap_interval_hand_cases():
         paired_difference_ci([1.0, 2.0], [1.0])
 
 
+def test_paired_bootstrap_resamples_whole_units():
+    # Ten key frames of twelve questions each; a frame's questions all go the same way. Counted as 120
+    # independent draws the interval is narrow; counted as the 10 frames they are, it is wide.
+    frames = [f"frame{f}" for f in range(10) for _ in range(12)]
+    a = [1.0 if int(f[5:]) % 2 else 0.0 for f in frames]
+    b = [0.0] * len(a)
+    per_question = paired_difference_ci(a, b)
+    per_frame = paired_difference_ci(a, b, units=frames)
+    assert per_question[1] - per_question[0] < 0.6 * (per_frame[1] - per_frame[0])
+    assert per_frame[0] < 0.5 < per_frame[1]
+    # One item per unit is the plain paired bootstrap.
+    assert paired_difference_ci(a, b, units=list(range(len(a)))) == per_question
+    with pytest.raises(ValueError, match="units"):
+        paired_difference_ci(a, b, units=frames[:-1])
+
+
 def _accuracy_items(correct: list[bool]) -> dict:
-    return {"avg": {i: 100.0 * c for i, c in enumerate(correct)}}
+    return {"avg": {(f"frame{i}", i): 100.0 * c for i, c in enumerate(correct)}}
 
 
 def test_claims_carry_a_paired_interval_and_say_when_the_verdict_is_within_noise():
@@ -628,6 +648,26 @@ def test_a_closeness_claim_is_settled_only_when_the_interval_is_inside_or_outsid
     assert detection_claim([50.0] * 20, [60.0] * 20).settled is True  # exactly 10 apart: outside
     wide = detection_claim([100.0, 0.0] * 5, [0.0, 100.0] * 5)  # 0 apart on average, but ± 50 per item
     assert wide.agrees is not None and wide.settled is False
+
+
+def test_a_closeness_claim_between_two_rows_at_chance_is_not_informative():
+    rows = [
+        Row("BEVLM", {"avg": 55.6}, "InternVL3-1B, B_UniAD"),
+        Row("Detection", {"avg": 53.8}, "Detection (UniAD)"),
+    ]
+    close = next(
+        c for c in check_claims("table1", rows, chance={"avg": 60.0}) if c.claim.tolerance is not None
+    )
+    assert close.agrees is None and "not informative" in (close.unchecked or "")
+    # One row above the majority class: the claim is judged again.
+    rows[0] = Row("BEVLM", {"avg": 62.0}, "InternVL3-1B, B_UniAD")
+    judged = next(
+        c for c in check_claims("table1", rows, chance={"avg": 60.0}) if c.claim.tolerance is not None
+    )
+    assert judged.agrees is not None and judged.unchecked is None
+    # The ordering claims are not touched by it.
+    ordering = check_claims("table1", rows, chance={"avg": 60.0})
+    assert all(c.unchecked is None for c in ordering)
 
 
 def test_other_tables_render_in_the_paper_layouts():

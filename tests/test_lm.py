@@ -21,6 +21,7 @@ from model.lm.bevlm import (
     BEV_CONTEXT,
     BEV_OPEN,
     IGNORE_INDEX,
+    AnswerLoss,
     AttentionCapture,
     BevLM,
     BevLmConfig,
@@ -250,6 +251,20 @@ def test_packed_loss_equals_separate_losses(model):
     expected = sum(l * n for l, n in zip(separate, count, strict=True)) / sum(count)
     assert packed == pytest.approx(expected, rel=1e-5)
     assert batched == pytest.approx(expected, rel=1e-5)
+    # Per QA: each question weighs the same, however many tokens its answer has.
+    with torch.no_grad():
+        per_qa = float(model.loss(tokens, [[q for q, _ in qa]], [[a for _, a in qa]], AnswerLoss.PER_QA))
+        per_qa_batched = float(
+            model.loss(
+                tokens.expand(2, -1, -1),
+                [[qa[0][0], qa[1][0]], qa[2][0]],
+                [[qa[0][1], qa[1][1]], qa[2][1]],
+                AnswerLoss.PER_QA,
+            )
+        )
+    assert per_qa == pytest.approx(sum(separate) / len(separate), rel=1e-5)
+    assert per_qa_batched == pytest.approx(per_qa, rel=1e-5)
+    assert per_qa != pytest.approx(packed, rel=1e-3)  # the long answer no longer dominates
 
 
 class ToyEncoder(nn.Module):

@@ -21,6 +21,9 @@ from model.data.sample import DETECTION_CLASSES, Box3D
 REGRESSION_NAMES = ("d_row", "d_col", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw", "vx", "vy")
 NUM_REGRESSION = len(REGRESSION_NAMES)
 VELOCITY_SLICE = slice(8, 10)
+# The occupancy branch's channels: the ten classes, then "some object moving faster than MOVING_SPEED_MPS".
+OCCUPANCY_CHANNELS = (*DETECTION_CLASSES, "moving")
+MOVING_SPEED_MPS = 0.5
 
 
 @dataclass(frozen=True)
@@ -41,12 +44,19 @@ class DetectionConfig:
     nms_kernel: int = 3
     top_k: int = 100
     score_threshold: float = 0.1
+    # A dense BEV occupancy branch beside CenterPoint's: per cell, whether a footprint of each class
+    # (and of any moving object) covers it, by binary cross-entropy. Every cell is supervised, where
+    # the heatmap supervises a few peaks, and it is what an existence question asks ("is there a car
+    # to the front left"). 0 builds no branch (checkpoints trained without it load unchanged).
+    occupancy_weight: float = 0.0
+    occupancy_pos_weight: float = 10.0  # an occupied cell weighs this many empty ones (they are sparse)
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors/arrays: compare by identity
 class DetectionOutput:
     heatmap: Tensor  # (B, 10, rows, cols) logits
     regression: Tensor  # (B, 10, rows, cols) channels as REGRESSION_NAMES
+    occupancy: Tensor | None = None  # (B, 11, rows, cols) logits: OCCUPANCY_CHANNELS; None without the branch
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors/arrays: compare by identity
@@ -55,13 +65,15 @@ class DetectionTargets:
     regression: Tensor  # (B, 10, rows, cols) valid where ``center_mask``
     center_mask: Tensor  # (B, rows, cols) bool: a box centre lies in this cell
     velocity_mask: Tensor  # (B, rows, cols) bool: ... and its velocity is known
+    occupancy: Tensor  # (B, 11, rows, cols) {0, 1}: OCCUPANCY_CHANNELS covered by a footprint
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors/arrays: compare by identity
 class DetectionLosses:
     heatmap: Tensor  # () Gaussian focal loss
     regression: Tensor  # () weighted L1
-    total: Tensor  # () heatmap + regression
+    total: Tensor  # () heatmap + regression (+ occupancy_weight * occupancy)
+    occupancy: Tensor | None = None  # () weighted BCE; None without the branch
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors/arrays: compare by identity
@@ -88,12 +100,14 @@ class DetectionHead(nn.Module):
 
         self.heatmap = branch(len(DETECTION_CLASSES))
         self.regression = branch(NUM_REGRESSION)
+        self.occupancy = branch(len(OCCUPANCY_CHANNELS)) if config.occupancy_weight > 0 else None
         # CenterNet's prior: the heatmap starts at p = 0.1 everywhere, so the focal loss starts stable.
         nn.init.constant_(self.heatmap[-1].bias, -math.log((1 - 0.1) / 0.1))
 
     def forward(self, bev: Tensor) -> DetectionOutput:
         x = self.shared(bev)  # (B, head_channels, rows, cols)
-        return DetectionOutput(heatmap=self.heatmap(x), regression=self.regression(x))
+        occupancy = self.occupancy(x) if self.occupancy is not None else None
+        return DetectionOutput(heatmap=self.heatmap(x), regression=self.regression(x), occupancy=occupancy)
 
     def loss(self, pred: DetectionOutput, targets: DetectionTargets) -> DetectionLosses:
         return detection_loss(pred, targets, self.config)
@@ -144,10 +158,13 @@ def build_targets(boxes_per_sample: list[tuple[Box3D, ...]], config: DetectionCo
     regression = np.zeros((b, NUM_REGRESSION, grid.rows, grid.cols), dtype=np.float32)
     center_mask = np.zeros((b, grid.rows, grid.cols), dtype=bool)
     velocity_mask = np.zeros((b, grid.rows, grid.cols), dtype=bool)
+    occupancy = np.zeros((b, len(OCCUPANCY_CHANNELS), grid.rows, grid.cols), dtype=np.float32)
+    cell_x, cell_y = grid.cell_to_ego(*np.meshgrid(np.arange(grid.rows), np.arange(grid.cols), indexing="ij"))
     for i, boxes in enumerate(boxes_per_sample):
         for box in boxes:
             if box.detection_class is None:
                 continue
+            _paint_footprint(occupancy[i], box, cell_x, cell_y, grid)
             x, y, z = (float(v) for v in box.center_ego)
             row_f, col_f = (float(v) for v in grid.ego_to_cell(x, y))
             row, col = math.floor(row_f + 0.5), math.floor(col_f + 0.5)
@@ -173,7 +190,29 @@ def build_targets(boxes_per_sample: list[tuple[Box3D, ...]], config: DetectionCo
         regression=torch.from_numpy(regression),
         center_mask=torch.from_numpy(center_mask),
         velocity_mask=torch.from_numpy(velocity_mask),
+        occupancy=torch.from_numpy(occupancy),
     )
+
+
+def _paint_footprint(
+    occupancy: np.ndarray, box: Box3D, cell_x: np.ndarray, cell_y: np.ndarray, grid: BevGrid
+) -> None:
+    """Mark the cells whose centre lies in ``box``'s footprint, in its class channel and, when it moves,
+    in the motion channel; a footprint smaller than a cell still marks the cell of its centre."""
+    x, y = float(box.center_ego[0]), float(box.center_ego[1])
+    length, width = float(box.size_lwh[0]), float(box.size_lwh[1])
+    c, s = math.cos(box.yaw_ego), math.sin(box.yaw_ego)
+    dx, dy = cell_x - x, cell_y - y  # (rows, cols)
+    along, across = c * dx + s * dy, -s * dx + c * dy
+    inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)  # (rows, cols)
+    row, col = (math.floor(float(v) + 0.5) for v in grid.ego_to_cell(x, y))
+    if 0 <= row < grid.rows and 0 <= col < grid.cols:
+        inside[row, col] = True
+    channels = [DETECTION_CLASSES.index(box.detection_class)]  # type: ignore[arg-type]
+    if math.isfinite(box.speed) and box.speed > MOVING_SPEED_MPS:
+        channels.append(len(DETECTION_CLASSES))
+    for ch in channels:
+        occupancy[ch][inside] = 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,7 +240,16 @@ def detection_loss(
     mask[:, VELOCITY_SLICE] = targets.velocity_mask.to(pred.regression)[:, None] * config.velocity_weight
     l1 = (pred.regression - target).abs() * mask
     regression = config.regression_weight * l1.sum() / targets.center_mask.sum().clamp(min=1)
-    return DetectionLosses(heatmap=heatmap, regression=regression, total=heatmap + regression)
+    if pred.occupancy is None:
+        return DetectionLosses(heatmap=heatmap, regression=regression, total=heatmap + regression)
+    pos_weight = torch.tensor(
+        config.occupancy_pos_weight, dtype=pred.occupancy.dtype, device=pred.occupancy.device
+    )
+    occupancy = F.binary_cross_entropy_with_logits(
+        pred.occupancy, targets.occupancy.to(pred.occupancy), pos_weight=pos_weight
+    )
+    total = heatmap + regression + config.occupancy_weight * occupancy
+    return DetectionLosses(heatmap=heatmap, regression=regression, total=total, occupancy=occupancy)
 
 
 # ---------------------------------------------------------------------------------------------

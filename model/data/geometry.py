@@ -235,7 +235,10 @@ class BevGrid:
     cols: int = 50
     x_range: tuple[float, float] = (-51.2, 51.2)  # metres, ego x (forward)
     y_range: tuple[float, float] = (-51.2, 51.2)  # metres, ego y (left)
-    z_range: tuple[float, float] = (-5.0, 3.0)  # metres, pillar height for the encoder
+    # Metres, the pillar heights the encoder samples. BEVFormer's [-5, 3] is a LiDAR-frame range (origin
+    # ~1.8 m above the road); in this ego frame the road is z = 0, so it puts two of four anchors
+    # underground. The shipped checkpoints were trained with it; a config may set e.g. [-0.5, 3.5].
+    z_range: tuple[float, float] = (-5.0, 3.0)
 
     @property
     def cell_x(self) -> float:

@@ -11,6 +11,7 @@ import random
 from dataclasses import dataclass
 from pathlib import Path
 
+from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, load_drivelm
 from model.data.nuscenes import NuScenes
 from model.data.sample import DataError, Sample
@@ -136,14 +137,30 @@ class TrainSplit:
 
 
 def select_qa(
-    pairs: tuple[QAPair, ...], limit: int | None, seed: int, epoch: int, token: str
+    pairs: tuple[QAPair, ...],
+    limit: int | None,
+    seed: int,
+    epoch: int,
+    token: str,
+    balance_yes_no: bool = False,
 ) -> list[QAPair]:
     """At most ``limit`` of a sample's QA, a fresh seeded subset each epoch (all of them in file order
-    when ``limit`` is None or not exceeded); the subset keeps file order."""
-    if limit is None or len(pairs) <= limit:
-        return list(pairs)
-    chosen = sorted(random.Random(f"{seed}/qa/{epoch}/{token}").sample(range(len(pairs)), limit))
-    return [pairs[i] for i in chosen]
+    when ``limit`` is None or not exceeded); the subset keeps file order.
+
+    With ``balance_yes_no``, the pool drawn from holds as many "Yes." as "No." QA (a seeded choice of
+    the more frequent answer's QA is left out this epoch), so that the subset does not teach the prior."""
+    rng = random.Random(f"{seed}/qa/{epoch}/{token}")
+    pool = list(range(len(pairs)))
+    if balance_yes_no:
+        answers = [parse_yes_no(p.answer) for p in pairs]
+        yes = [i for i in pool if answers[i] is True]
+        no = [i for i in pool if answers[i] is False]
+        n = min(len(yes), len(no))
+        kept = set(rng.sample(yes, n)) | set(rng.sample(no, n))
+        pool = [i for i in pool if answers[i] is None or i in kept]
+    if limit is not None and len(pool) > limit:
+        pool = sorted(rng.sample(pool, limit))
+    return [pairs[i] for i in pool]
 
 
 def spread(items: list, count: int) -> list:

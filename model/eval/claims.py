@@ -9,19 +9,22 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from model.eval.qa_eval import Baseline
 from model.eval.rows import downsampling_rows, ego3d_rows, existence_rows, table4_rows, vqa_rows
 from model.eval.sections import Sections
-from model.eval.tables import CheckedClaim, check_claims
+from model.eval.tables import CheckedClaim, check_claims, existence_values
 
 
 def all_claims(s: Sections) -> list[CheckedClaim]:
     """Every paper claim, checked on the rows the tables print."""
+    majority = s.existence.reports.get(Baseline.MAJORITY.value)
+    chance = existence_values(majority) if majority is not None else None  # on the same questions
     return [
-        *check_claims("table1", existence_rows(s, "table1")),
-        *check_claims("table2", existence_rows(s, "table2")),
+        *check_claims("table1", existence_rows(s, "table1"), chance=chance),
+        *check_claims("table2", existence_rows(s, "table2"), chance=chance),
         *check_claims("table3", ego3d_rows(s)),
         *check_claims("table4", table4_rows(s)),
-        *check_claims("downsampling", downsampling_rows(s)),
+        *check_claims("downsampling", downsampling_rows(s), chance=chance),
         *check_claims("vqa_ablation", vqa_rows(s)),
     ]
 

@@ -53,14 +53,27 @@ def parse_distance(answer: str) -> float | None:
     return float(match.group(0)) if match else None
 
 
+# The farthest two points of the BEV square (±51.2 m) can be: an answer with no number counts as the
+# worst answer in range, max(d, WORST_DISTANCE_M - d) off, so that models are compared on the same items
+# and saying nothing never beats a wrong number.
+WORST_DISTANCE_M = 2 * 51.2 * math.sqrt(2)
+
+
+def unparsed_distance_error(true_m: float) -> float:
+    return max(true_m, WORST_DISTANCE_M - true_m)
+
+
 @dataclass(frozen=True)
 class Ego3DScores:
     accuracy: dict[str, float]  # MCQ category -> fraction correct (categories with items only)
     counts: dict[str, int]  # category -> number of items (MCQ and numeric)
     mcq_invalid: int  # MCQ answers that named no option
-    distance_l1: float  # mean |predicted - true| metres over parsed numeric answers; NaN if none
+    # Mean |predicted - true| metres over every numeric item, an unparsed one counting as
+    # unparsed_distance_error; NaN without numeric items.
+    distance_l1: float
     distance_invalid: int  # numeric answers without a number
     mcq_correct: tuple[bool, ...] = ()  # per MCQ item, in item order (its mean is ``mcq_average``)
+    distance_errors: tuple[float, ...] = ()  # per numeric item, in item order (its mean is distance_l1)
 
     @property
     def mcq_average(self) -> float:
@@ -96,10 +109,12 @@ def ego3d_scores(items: Sequence[Ego3DItem], answers: Sequence[str]) -> Ego3DSco
         elif item.category == NUMERIC_CATEGORY:
             counts[item.category] = counts.get(item.category, 0) + 1
             metres = parse_distance(answer)
+            true_m = float(item.answer)
             if metres is None:
                 distance_invalid += 1
+                errors.append(unparsed_distance_error(true_m))
             else:
-                errors.append(abs(metres - float(item.answer)))
+                errors.append(abs(metres - true_m))
     accuracy = {c: correct[c] / counts[c] for c in MCQ_CATEGORIES if counts.get(c)}
     return Ego3DScores(
         accuracy=accuracy,
@@ -108,4 +123,5 @@ def ego3d_scores(items: Sequence[Ego3DItem], answers: Sequence[str]) -> Ego3DSco
         distance_l1=sum(errors) / len(errors) if errors else math.nan,
         distance_invalid=distance_invalid,
         mcq_correct=tuple(mcq_correct),
+        distance_errors=tuple(errors),
     )

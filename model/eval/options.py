@@ -21,7 +21,9 @@ class Caps:
     max_val_frames: int | None = None  # QA sections use the first N key frames of the split (None: all)
     # Sized for a full run (7 QA models, 5 planning models) well under an hour on 2 CPU cores; the
     # generated val split has 320 existence and ~1,600 open-ended QA.
-    max_existence: int = 200  # existence questions (stratified by class and answer)
+    # Existence questions: None asks all of them, so the yes/no mix is the split's own, as in the paper;
+    # a cap draws a subset stratified by class and answer.
+    max_existence: int | None = None
     max_open_ended: int = 24  # open-ended QA for the language metrics (stratified by category)
     max_drivelm_frames: int = 6  # key frames of DriveLM's challenge test file
     max_drivelm_qa_per_frame: int | None = None  # None: every QA the test file keeps
@@ -83,6 +85,8 @@ QA_MODELS: tuple[str, ...] = (
 # The models that answer the DriveLM test file and Ego3D (the downsampling variants only need
 # existence and the language metrics).
 FULL_QA_MODELS: frozenset[str] = frozenset({"baseline", "distilled", "image_tokens"})
+# The models whose detection head is scored by nuscenes-devkit (the ablations share the baseline's).
+DETECTION_MODELS: tuple[str, ...] = ("baseline", "distilled")
 PLAN_MODELS: tuple[str, ...] = (
     "baseline",
     "distilled",

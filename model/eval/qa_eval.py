@@ -87,10 +87,13 @@ def stratified_sample(items: Sequence[T], key: Callable[[T], Hashable], cap: int
 
 
 def select_existence(
-    questions: Sequence[ExistenceQuestion], allowed: frozenset[str], cap: int, seed: int
+    questions: Sequence[ExistenceQuestion], allowed: frozenset[str], cap: int | None, seed: int
 ) -> list[ExistenceQuestion]:
-    """The existence questions on ``allowed`` samples, at most ``cap``, stratified by (class, answer)."""
+    """The existence questions on ``allowed`` samples: all of them (``cap`` None), or at most ``cap``
+    stratified by (class, answer)."""
     pool = [q for q in questions if q.sample_token in allowed]
+    if cap is None:
+        return pool
     return stratified_sample(pool, lambda q: (q.query.cls, q.answer), cap, f"{seed}/existence")
 
 

@@ -17,9 +17,10 @@ from pathlib import Path
 from typing import Any
 
 from model.data.drivelm import iter_qa
+from model.data.sample import DETECTION_CLASSES
 from model.eval import plots
 from model.eval.claims import all_claims, noise_summary, verdict
-from model.eval.options import QA_MODELS, Caps, EvalOptions
+from model.eval.options import DETECTION_MODELS, QA_MODELS, Caps, EvalOptions
 from model.eval.planning import HORIZONS_S, SCENARIO_TYPES, MeanStd
 from model.eval.rows import (
     DOWNSAMPLING,
@@ -40,6 +41,7 @@ from model.eval.tables import (
     downsampling_table,
     format_ci,
     language_table,
+    markdown_table,
     table1,
     table2,
     table3,
@@ -55,8 +57,13 @@ def _existence_notes(s: Sections, caps: Caps) -> list[str]:
     qa, ex = s.qa, s.existence
     kept = s.val_existence
     notes = [
-        f"{len(ex.questions)} existence questions drawn from {s.frames} val key frames (cap "
-        f"{caps.max_existence}, seeded, stratified by class and answer) out of {kept.kept} kept by the "
+        f"{len(ex.questions)} existence questions on {s.frames} val key frames ("
+        + (
+            "all of them: the split's own yes/no mix"
+            if caps.max_existence is None
+            else f"cap {caps.max_existence}, seeded, stratified by class and answer"
+        )
+        + f") out of {kept.kept} kept by the "
         f"paper's ±51.2 m filter ({kept.parsed} parsed, {kept.dropped_contradicted} contradicted and "
         f"{kept.dropped_undetermined} undetermined dropped).",
         f"BEVLM rows: the greedy answer (at most {caps.yes_no_tokens} new tokens, from the BEV prefix "
@@ -139,8 +146,47 @@ def build_tables(s: Sections, options: EvalOptions) -> dict[str, str]:
             ],
         ),
         "vqa_ablation": with_notes(vqa_ablation_table(vqa_rows(s)), _planning_notes(s, options)),
+        "detection": detection_table(s),
     }
     return tables
+
+
+def detection_table(s: Sections) -> str:
+    """mAP, NDS and per-class AP from nuscenes-devkit, the ground truth's own score first."""
+    d = s.detection
+    rows = [("ground truth as prediction", d.ground_truth)] + [(n, d.scores.get(n)) for n in DETECTION_MODELS]
+    headers = ["model", "mAP", "NDS", *(c.replace("_", " ") for c in DETECTION_CLASSES)]
+    cells = []
+    for name, scores in rows:
+        if scores is None:
+            reason = d.missing.get(name if name in DETECTION_MODELS else "ground_truth", "not run")
+            cells.append([name, reason, *[""] * (len(headers) - 2)])
+            continue
+        cells.append(
+            [name, f"{scores.mean_ap:.3f}", f"{scores.nd_score:.3f}"]
+            + [f"{scores.class_ap[c]:.3f}" for c in DETECTION_CLASSES]
+        )
+    gt = d.ground_truth
+    absent = [c for c in DETECTION_CLASSES if gt is not None and gt.class_ap[c] < 0.5]
+    notes = [
+        f"nuscenes-devkit DetectionEval (detection_cvpr_2019) on every val key frame (custom split "
+        f"{d.split_name!r} in splits.json); predictions in detection_<model>.json (nuScenes' submission "
+        "format). mAP and NDS average over all ten classes, as the devkit does.",
+        "The ground-truth row scores the annotations as predictions: AP 1 on every class with a box "
+        "inside its range proves the chain (frames, sizes, rotations, split); "
+        + (
+            f"AP 0 on {', '.join(absent)}: no such box within range in this val split, so the best any "
+            f"model can reach here is mAP {gt.mean_ap:.2f}."
+            if absent and gt is not None
+            else "every class is present."
+        ),
+    ]
+    return (
+        "### Detection (nuScenes metrics)\n\n"
+        + markdown_table(headers, cells)
+        + "\n\n"
+        + "".join(f"- {n}\n" for n in notes)
+    )
 
 
 def _model_label(s: Sections, name: str) -> str:

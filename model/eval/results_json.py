@@ -18,8 +18,9 @@ from model.eval.language import DriveLMScores, LanguageScores
 from model.eval.metrics import BinaryScores, ExistenceReport
 from model.eval.options import EvalOptions
 from model.eval.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
+from model.eval.rows import existence_frames
 from model.eval.sections import ModelFacts, Sections
-from model.eval.tables import CheckedClaim
+from model.eval.tables import CheckedClaim, paired_difference_ci
 from model.lm.checkpoint import to_jsonable
 
 # ---------------------------------------------------------------------------------------------
@@ -119,7 +120,7 @@ def ego3d_json(scores: Ego3DScores, facts: ModelFacts) -> dict:
                 "tokens": facts.tokens,
                 "encoder_params": facts.encoder_params,
             },
-            {"distance_l1": "no numeric answer parsed (or no numeric item selected)"},
+            {"distance_l1": "no numeric item selected"},
         ),
     }
 
@@ -203,14 +204,54 @@ def settings_json(options: EvalOptions) -> dict:
     return settings
 
 
+def headline_json(s: Sections) -> dict:
+    """The figures a reader looks at first (the goals of a model that sees), each null explained."""
+    reports, correct = s.existence.reports, s.existence.correct
+    frames = existence_frames(s)
+    # headline key -> the existence report's name (the baselines by their Baseline value)
+    names = {n: n for n in ("baseline", "distilled", "majority", "probe")} | {"detection_rule": "detection"}
+    avg = {k: 100 * reports[v].overall.accuracy for k, v in names.items() if v in reports}
+    recall = {n: reports[n].overall.recall for n in ("baseline", "distilled") if n in reports}
+    cis: dict[str, dict[str, list[float]]] = {"majority": {}, "probe": {}}
+    if "distilled" in correct:
+        for other in cis:
+            if other in correct and len(frames) >= 2:
+                mine = [100.0 * c for c in correct["distilled"]]
+                theirs = [100.0 * c for c in correct[other]]
+                cis[other]["distilled"] = list(paired_difference_ci(mine, theirs, units=frames))
+    det = s.detection.scores
+    not_yet = "not measured yet: the pointing game and the map statistics are still to be built"
+    return {
+        "existence_avg": avg,
+        "existence_yes_recall": recall,
+        "existence_ci_vs_majority": cis["majority"],
+        "existence_ci_vs_probe": cis["probe"],
+        "detection_map": {n: x.mean_ap for n, x in det.items()},
+        "detection_nds": {n: x.nd_score for n, x in det.items()},
+        "pointing_hit": None,
+        "faithful_share": None,
+        "sector_mass_ratio": None,
+        "train_wall_s": None,
+        "null_reasons": {
+            "pointing_hit": not_yet,
+            "faithful_share": not_yet,
+            "sector_mass_ratio": not_yet,
+            "train_wall_s": "the shipped checkpoints' training did not record its pipeline wall time",
+        },
+        "notes": "existence in %, intervals of the paired difference in points, resampling key frames",
+    }
+
+
 def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> dict:
     meteor_reason = "skipped (--quick or Caps.meteor=False)"
     qa = s.qa
     return {
         "meta": dict(meta),
         "settings": settings_json(options),
+        "headline": headline_json(s),
         "not_run": {
             "qa": qa.missing,
+            "detection": s.detection.missing,
             "open_loop": s.open_loop.missing,
             "closed_loop": s.closed_loop.missing,
         },
@@ -258,6 +299,24 @@ def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> 
                 ]
                 for n, texts in s.ego3d.texts.items()
             },
+        },
+        "detection": {
+            "split": s.detection.split_name,
+            "config": "detection_cvpr_2019",
+            "ground_truth_as_prediction": None
+            if s.detection.ground_truth is None
+            else s.detection.ground_truth.to_json(),
+            "models": {n: x.to_json() for n, x in s.detection.scores.items()},
+            "not_run": s.detection.missing,
+            **(
+                {
+                    "null_reasons": {
+                        "ground_truth_as_prediction": s.detection.missing.get("ground_truth", "not run")
+                    }
+                }
+                if s.detection.ground_truth is None
+                else {}
+            ),
         },
         "open_loop": {
             n: {

@@ -11,6 +11,7 @@ import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
+from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.metrics import ExistenceReport
 from model.eval.qa_eval import Baseline
 from model.eval.sections import QaResult, Sections
@@ -33,11 +34,19 @@ def _missing(qa: QaResult, name: str) -> str:
     return qa.missing.get(name, "not run")
 
 
-def percent_per_item(correct: Sequence[bool] | None, *metrics: str) -> dict[str, dict[Hashable, float]]:
-    """Row.per_item for accuracy metrics in %, keyed by item index: 100 per right item, 0 per wrong."""
+def percent_per_item(
+    correct: Sequence[bool] | None, *metrics: str, units: Sequence[str] | None = None
+) -> dict[str, dict[Hashable, float]]:
+    """Row.per_item for accuracy metrics in %: 100 per right item, 0 per wrong, keyed by (unit, index),
+    where ``units[i]`` is item i's key frame: the claims' intervals resample key frames, since the
+    questions about one frame are not independent draws."""
     if correct is None:
         return {}
-    values: dict[Hashable, float] = {i: 100.0 * c for i, c in enumerate(correct)}
+    if units is None or len(units) != len(correct):
+        raise ValueError(f"need the key frame of each of the {len(correct)} items")
+    values: dict[Hashable, float] = {
+        (u, i): 100.0 * c for i, (u, c) in enumerate(zip(units, correct, strict=True))
+    }
     return {m: values for m in metrics}
 
 
@@ -57,17 +66,23 @@ BASELINE_ROWS: tuple[tuple[Baseline, str, str], ...] = (
 )
 
 
+def existence_frames(s: Sections) -> list[str]:
+    """The key frame of each existence question, in question order: the unit the intervals resample."""
+    return [q.sample_token for q in s.existence.questions]
+
+
 def existence_rows(s: Sections, table: str) -> list[Row]:
     """Rows of Table 1 ("table1") or Table 2 ("table2"): the baselines, then the BEVLM models. Table 2
     of the paper has no baseline rows (ours are listed without a paper row) but has image tokens."""
     qa, reports = s.qa, s.existence.reports
     llm = short_llm(qa.llm_name)
+    frames = existence_frames(s)
     rows = []
     for baseline, label, paper in BASELINE_ROWS:
         report = reports.get(baseline.value)
         values = existence_values(report) if report is not None else {}
         reason = None if report is not None else _missing(qa, "baselines")
-        per_item = percent_per_item(s.existence.correct.get(baseline.value), "avg", "acc")
+        per_item = percent_per_item(s.existence.correct.get(baseline.value), "avg", "acc", units=frames)
         rows.append(
             Row(_label(label, reason), values, paper if table == "table1" else None, per_item=per_item)
         )
@@ -79,7 +94,7 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
         report = reports.get(name)
         values = existence_values(report) if report is not None else {}
         label = _label(label, None if report is not None else _missing(qa, name))
-        per_item = percent_per_item(s.existence.correct.get(name), "avg", "acc")
+        per_item = percent_per_item(s.existence.correct.get(name), "avg", "acc", units=frames)
         rows.append(Row(label, values, paper, unchecked=unparsed_majority(report), per_item=per_item))
     return rows
 
@@ -120,7 +135,12 @@ def ego3d_rows(s: Sections) -> list[Row]:
         unchecked = mostly_unparsed(
             scores.mcq_invalid, len(scores.mcq_correct), "multiple-choice answers named no option"
         )
-        per_item = percent_per_item(scores.mcq_correct, "avg")
+        mcq_frames = [str(i.sample_token) for i in s.ego3d.items if i.category in MCQ_CATEGORIES]
+        per_item = percent_per_item(scores.mcq_correct, "avg", units=mcq_frames)
+        distance_frames = [str(i.sample_token) for i in s.ego3d.items if i.category == NUMERIC_CATEGORY]
+        per_item["l1"] = {
+            (u, i): e for i, (u, e) in enumerate(zip(distance_frames, scores.distance_errors, strict=True))
+        }
         rows.append(Row(label, ego3d_values(scores, facts.tokens), paper, text, unchecked, per_item))
     return rows
 
@@ -171,6 +191,8 @@ def _plan_row(s: Sections, name: str) -> PlanRow:
         per_item["l2_avg"] = dict(s.open_loop.l2_per_plan[name])
     runs = s.closed_loop.runs.get(name)
     if ncap is not None and runs:
+        # Keyed (variant, seed): the intervals resample whole variants, since one scenario's seeds share
+        # its layout and are not independent draws.
         scores: dict[Hashable, float] = {(r.scenario, r.seed): r.score for r in runs}
         # The score is a mean over types of means over variants; it equals the plain mean over runs
         # only when every variant has one run per seed, which the pairing needs anyway.
@@ -223,7 +245,7 @@ def downsampling_rows(s: Sections) -> list[Row]:
         if lang is not None:
             values.update(language_values(lang))
         reason = None if report is not None else _missing(s.qa, name)
-        per_item = percent_per_item(s.existence.correct.get(name), "avg")
+        per_item = percent_per_item(s.existence.correct.get(name), "avg", units=existence_frames(s))
         rows.append(
             Row(
                 _label(f"{llm}, {method}", reason),

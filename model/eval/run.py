@@ -28,6 +28,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
@@ -46,6 +47,14 @@ from model.data.split import TrainSplit, spread
 from model.data.world.generate import default_config, generate_split, split_exists
 from model.eval.baselines import ProbeConfig
 from model.eval.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+from model.eval.detection import (
+    SPLIT_NAME,
+    DevkitError,
+    detect_split,
+    ground_truth_boxes,
+    score_split,
+    write_submission,
+)
 from model.eval.ego3d_eval import ego3d_scores
 from model.eval.existence import ExistenceSet, collect_existence_questions
 from model.eval.language import (
@@ -59,7 +68,7 @@ from model.eval.language import (
 )
 from model.eval.metrics import ExistenceReport, existence_report
 from model.eval.open_loop import evaluate_open_loop
-from model.eval.options import FULL_QA_MODELS, PLAN_MODELS, QA_MODELS, Caps, EvalOptions
+from model.eval.options import DETECTION_MODELS, FULL_QA_MODELS, PLAN_MODELS, QA_MODELS, Caps, EvalOptions
 from model.eval.planning import summarize_over_seeds
 from model.eval.qa_eval import (
     AnswerBook,
@@ -85,6 +94,7 @@ from model.eval.report import build_tables, readme, write_plots
 from model.eval.results_json import results_json
 from model.eval.sections import (
     ClosedLoopSection,
+    DetectionSection,
     DriveLMSection,
     Ego3DSection,
     ExistenceSection,
@@ -266,6 +276,7 @@ def run_qa(
     store = BevStore(data.val)
     books: dict[str, AnswerBook] = {}
     facts: dict[str, ModelFacts] = {}
+    detections: dict[str, dict[str, list[dict]]] = {}
     baselines: dict[Baseline, list[bool]] = {}
     fit = None
     for name in QA_MODELS:
@@ -298,6 +309,12 @@ def run_qa(
             encoder_fingerprint=store.fingerprint(model),
             llm=llm.name,
         )
+        if name in DETECTION_MODELS and model.detection is not None and model.has_bev_tokens:
+            start = time.perf_counter()
+            detections[name] = detect_split(
+                model.detection, lambda item, m=model: store.bev(m, item.token), data.val
+            )
+            progress.timed(f"detections {name}", time.perf_counter() - start)
         book = books[name]
         detail = ", ".join(f"{s.value} {t:.1f} s" for s, t in book.answer_s.items())
         progress.timed(f"qa {name}", time.perf_counter() - start)
@@ -308,7 +325,36 @@ def run_qa(
         del model
     if "baseline" in missing:
         missing.setdefault("baselines", missing["baseline"])
-    return QaResult(selection, books, facts, baselines, fit, missing, llm.name)
+    return QaResult(selection, books, facts, baselines, fit, missing, llm.name, detections)
+
+
+def detection_section(qa: QaResult, data: EvalData, progress: Progress) -> DetectionSection:
+    """nuscenes-devkit's DetectionEval (detection_cvpr_2019) of each model's detections on all val key
+    frames, and of the ground truth itself (the check of the chain: AP 1 on each class present)."""
+    val = data.val
+    scores, missing = {}, {}
+    gt = {item.token: ground_truth_boxes(val.sample(item.token)) for item in val.items}
+    with tempfile.TemporaryDirectory(prefix="bevlm-detection-") as scratch:
+        for name, results in [("ground_truth", gt), *qa.detections.items()]:
+            start = time.perf_counter()
+            try:
+                scores[name] = score_split(val, results, Path(scratch) / f"detection_{name}.json")
+            except (DevkitError, OSError, ValueError) as e:
+                missing[name] = f"not run: {e}"
+                progress.log(f"detection {name}: {missing[name]}")
+                continue
+            progress.timed(f"detection eval {name}", time.perf_counter() - start)
+            progress.log(f"detection {name}: mAP {scores[name].mean_ap:.3f}, NDS {scores[name].nd_score:.3f}")
+    for name in DETECTION_MODELS:
+        if name not in qa.detections and name not in missing:
+            missing[name] = qa.missing.get(name, "not run: no detection head in the checkpoint")
+    return DetectionSection(
+        split_name=SPLIT_NAME,
+        scores={n: x for n, x in scores.items() if n != "ground_truth"},
+        ground_truth=scores.get("ground_truth"),
+        submissions=dict(qa.detections),
+        missing=missing,
+    )
 
 
 def _failed(error: Exception, progress: Progress) -> str:
@@ -588,12 +634,14 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
     language = language_section(qa, options.caps, progress)
     drivelm = drivelm_section(qa, options.caps, progress)
     ego3d = ego3d_section(qa, options.caps)
+    detection = detection_section(qa, data, progress)
     sections = Sections(
         qa=qa,
         existence=existence,
         language=language,
         drivelm=drivelm,
         ego3d=ego3d,
+        detection=detection,
         open_loop=open_loop,
         closed_loop=closed_loop,
         projector_note=projector_provenance(entries["baseline"].directory),
@@ -608,6 +656,10 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
         for name, predictions in sections.drivelm.predictions.items():
             file = f"drivelm_predictions_{name}.json"
             save_drivelm_predictions(predictions, tmp / file)
+            prediction_files.append(file)
+        for name, results in sections.detection.submissions.items():
+            file = f"detection_{name}.json"  # nuScenes' detection submission format
+            write_submission(tmp / file, results)
             prediction_files.append(file)
         for name in qa.books:
             file = f"answers_{name}.json"

@@ -12,6 +12,7 @@ from typing import Any
 
 from model.data.drivelm import DriveLMFile
 from model.data.ego3d import Ego3DItem
+from model.eval.detection import DetectionScores
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.existence import ExistenceQuestion, ExistenceSet
 from model.eval.language import DriveLMPrediction, DriveLMScores, LanguageScores
@@ -72,6 +73,8 @@ class QaResult:
     fit: BaselineFit | None
     missing: dict[str, str]  # model or "baselines" -> reason
     llm_name: str
+    # DETECTION_MODELS -> sample token -> nuScenes submission boxes, on every val key frame
+    detections: dict[str, dict[str, list[dict]]] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -108,6 +111,17 @@ class Ego3DSection:
     texts: dict[str, list[str]]
 
 
+@dataclass(frozen=True)
+class DetectionSection:
+    """nuscenes-devkit's DetectionEval of each model's detection head on the val split."""
+
+    split_name: str  # the custom split in <val>/<version>/splits.json
+    scores: dict[str, DetectionScores]  # model -> scores
+    ground_truth: DetectionScores | None  # the GT as the prediction: AP 1 for every class present
+    submissions: dict[str, dict[str, list[dict]]]  # model -> the scored submission's results
+    missing: dict[str, str]  # model or "ground_truth" -> why it has no scores
+
+
 # ---------------------------------------------------------------------------------------------
 # 3. Planning
 
@@ -141,6 +155,7 @@ class Sections:
     language: LanguageSection
     drivelm: DriveLMSection
     ego3d: Ego3DSection
+    detection: DetectionSection
     open_loop: OpenLoopSection
     closed_loop: ClosedLoopSection
     projector_note: str

@@ -349,24 +349,48 @@ BOOTSTRAP_RESAMPLES = 4000
 
 
 def paired_difference_ci(
-    a: Sequence[float], b: Sequence[float], level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES
+    a: Sequence[float],
+    b: Sequence[float],
+    level: float = 0.95,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    units: Sequence[Hashable] | None = None,
 ) -> tuple[float, float]:
-    """Percentile bootstrap interval of mean(a) - mean(b), resampling items (a[i] and b[i] are one
-    item under two models, so the pairing cancels the items' own difficulty). Seeded: the same
-    inputs give the same interval. numpy only (scipy.stats.bootstrap would be the one use of scipy)."""
+    """Percentile bootstrap interval of mean(a) - mean(b) (a[i] and b[i] are one item under two
+    models, so the pairing cancels the items' own difficulty). Seeded: the same inputs give the same
+    interval. numpy only (scipy.stats.bootstrap would be the one use of scipy).
+
+    ``units[i]`` names the independent unit item i belongs to (the key frame a question asks about):
+    whole units are resampled, so a dozen questions about one frame count as one draw, not twelve.
+    None: every item is its own unit."""
     diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)  # (n,)
     if diff.ndim != 1 or len(diff) < 2 or len(a) != len(b):
         raise ValueError(f"need two equally long sequences of at least 2 items, got {len(a)} and {len(b)}")
+    if units is None:
+        units = range(len(diff))
+    if len(units) != len(diff):
+        raise ValueError(f"{len(units)} units for {len(diff)} items")
+    index = {u: j for j, u in enumerate(dict.fromkeys(units))}
+    unit_of = np.array([index[u] for u in units])  # (n,)
+    sums = np.bincount(unit_of, weights=diff)  # (G,)
+    counts = np.bincount(unit_of).astype(np.float64)  # (G,)
     rng = np.random.default_rng(0)
-    means = diff[rng.integers(0, len(diff), size=(resamples, len(diff)))].mean(axis=1)  # (resamples,)
+    draws = rng.integers(0, len(sums), size=(resamples, len(sums)))  # (resamples, G)
+    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)  # (resamples,)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
 
 def check_claims(
-    table: str, rows: Sequence[Row], claims: Sequence[PaperClaim] = PAPER_CLAIMS
+    table: str,
+    rows: Sequence[Row],
+    claims: Sequence[PaperClaim] = PAPER_CLAIMS,
+    chance: Mapping[str, float] | None = None,
 ) -> list[CheckedClaim]:
-    """The claims of ``table`` evaluated on the paper's rows and on the rows of ours that mirror them."""
+    """The claims of ``table`` evaluated on the paper's rows and on the rows of ours that mirror them.
+
+    ``chance[metric]`` is what the majority class scores on the same items. A closeness claim ("within
+    3 points of") is not informative when neither row beats it: two models at chance are close to
+    each other too, whatever they know."""
     paper = PAPER_TABLES[table]
     unknown = [row.paper for row in rows if row.paper is not None and row.paper not in paper]
     if unknown:
@@ -381,15 +405,25 @@ def check_claims(
         ours = None
         if a is not None and b is not None and claim.metric in a.values and claim.metric in b.values:
             ours = (float(a.values[claim.metric]), float(b.values[claim.metric]))
-        unchecked = "; ".join(r.unchecked for r in (a, b) if r is not None and r.unchecked) or None
+        reasons = [r.unchecked for r in (a, b) if r is not None and r.unchecked]
+        floor = (chance or {}).get(claim.metric)
+        if claim.tolerance is not None and ours is not None and floor is not None and max(ours) <= floor:
+            reasons.append(
+                f"not informative: neither row is above the majority class ({_num(floor)}), and two "
+                "rows at chance are close whatever they know"
+            )
+        unchecked = "; ".join(reasons) or None
         ci = None
         if ours is not None and a is not None and b is not None:
             items_a, items_b = a.per_item.get(claim.metric), b.per_item.get(claim.metric)
             # Only on the very same items: a row that lost some (a failed run) has no interval.
             if items_a is not None and items_b is not None and items_a.keys() == items_b.keys():
                 keys = list(items_a)
+                # A (unit, index) key resamples by unit (percent_per_item); a plain key is its own unit.
+                units = [k[0] if isinstance(k, tuple) else k for k in keys]
                 if len(keys) >= 2:
-                    ci = paired_difference_ci([items_a[k] for k in keys], [items_b[k] for k in keys])
+                    a_items, b_items = [items_a[k] for k in keys], [items_b[k] for k in keys]
+                    ci = paired_difference_ci(a_items, b_items, units=units)
         label = a.label if a is not None else None
         out.append(CheckedClaim(claim, paper_values, ours, label, unchecked, ci))
     return out

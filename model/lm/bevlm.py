@@ -25,6 +25,7 @@ so callers work unchanged for either source.
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -50,6 +51,17 @@ SYSTEM_PROMPT = "You are a driving assistant. Answer questions about the scene a
 _QUESTION_SENTINEL = "\x00QUESTION\x00"
 _ANSWER_SENTINEL = "\x00ANSWER\x00"
 IGNORE_INDEX = -100  # label value of every token that is not part of an answer (HF convention)
+
+
+class AnswerLoss(enum.Enum):
+    """How the answer cross-entropy of packed QA is averaged."""
+
+    # Over every answer token: a one-word "Yes." weighs as little as its two tokens, so in a sample
+    # whose other answers are sentences the yes/no decision is a few per cent of the signal.
+    PER_TOKEN = "per_token"
+    # Per QA first, then over the QA: every question counts the same, however long its answer.
+    PER_QA = "per_qa"
+
 
 # ---------------------------------------------------------------------------------------------
 # Attention. One implementation serves every call, so nothing is switched on the shared LLM between
@@ -510,15 +522,19 @@ class BevLM(nn.Module):
         same = segments[:, :, None] == segments[:, None, :]
         to_prefix = (segments == 0)[:, None, :].expand(-1, L, -1)
         allowed = causal & (same | to_prefix)  # (B, L, L); padding rows keep their diagonal: no empty rows
-        return PackedBatch(ids=ids, positions=positions, allowed=allowed[:, None], labels=labels)
+        return PackedBatch(
+            ids=ids, positions=positions, allowed=allowed[:, None], labels=labels, segments=segments
+        )
 
     def loss(
         self,
         bev_tokens: torch.Tensor,
         questions: Sequence[str | Sequence[str]],
         answers: Sequence[str | Sequence[str]],
+        averaging: AnswerLoss = AnswerLoss.PER_TOKEN,
     ) -> torch.Tensor:
-        """Mean cross-entropy over all answer tokens (each answer's end token included).
+        """Cross-entropy of the answer tokens (each answer's end token included), averaged as
+        ``averaging`` says: over all answer tokens, or per QA first and then over the QA.
 
         ``bev_tokens`` (B, N, hidden); ``questions[b]``/``answers[b]``: one string or a list of strings for
         sample b, packed into one sequence behind the sample's single BEV prefix (see :meth:`pack`)."""
@@ -534,7 +550,18 @@ class BevLM(nn.Module):
         # Logits only where an answer token is predicted: the 49k-way head on ~1,000 positions would
         # cost more than the rest of the step.
         logits = self.llm.get_output_embeddings()(hidden[b_idx, t_idx - 1]).float()  # (T, V)
-        return F.cross_entropy(logits, batch.labels[b_idx, t_idx])
+        if averaging is AnswerLoss.PER_TOKEN:
+            return F.cross_entropy(logits, batch.labels[b_idx, t_idx])
+        per_token = F.cross_entropy(logits, batch.labels[b_idx, t_idx], reduction="none")  # (T,)
+        # One id per (sample, QA segment); segments are 1..n within a sample.
+        qa_id = b_idx * (int(batch.segments.max()) + 1) + batch.segments[b_idx, t_idx]
+        _, qa_index = torch.unique(qa_id, return_inverse=True)  # (T,) -> 0..Q-1
+        num_qa = int(qa_index.max()) + 1
+        sums = torch.zeros(num_qa, dtype=per_token.dtype, device=per_token.device).index_add(
+            0, qa_index, per_token
+        )
+        counts = torch.bincount(qa_index, minlength=num_qa).to(per_token.dtype)
+        return (sums / counts).mean()
 
     # ----- inference
 
@@ -664,9 +691,11 @@ class PackedBatch:
     positions: torch.Tensor  # (B, L) position ids (restart after the prefix for each QA)
     allowed: torch.Tensor  # (B, 1, L, L) bool, True where a query may attend a key
     labels: torch.Tensor  # (B, L) answer token ids, IGNORE_INDEX elsewhere
+    segments: torch.Tensor  # (B, L) 0 for the prefix, j for the j-th QA, -1 for padding
 
     def to(self, device: torch.device) -> PackedBatch:
-        return PackedBatch(*(t.to(device) for t in (self.ids, self.positions, self.allowed, self.labels)))
+        tensors = (self.ids, self.positions, self.allowed, self.labels, self.segments)
+        return PackedBatch(*(t.to(device) for t in tensors))
 
     def additive_mask(self, dtype: torch.dtype) -> torch.Tensor:
         """(B, 1, L, L) float: 0 where allowed, the dtype's min elsewhere (eager and sdpa both take it)."""

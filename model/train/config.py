@@ -29,6 +29,7 @@ from model.config import ConfigError, ModelConfig, apply_overrides
 from model.data.drivelm import QA_CATEGORIES
 from model.data.geometry import BevGrid
 from model.data.split import DataConfig
+from model.lm.bevlm import AnswerLoss
 from model.lm.projector import Downsample, ProjectorConfig
 
 
@@ -117,6 +118,11 @@ class AlignConfig:
     max_qa_per_sample: int | None = 6
     # The frozen encoder's BEV per sample is computed once and reused every epoch.
     cache_bev: bool = True
+    # How the packed QA's cross-entropy is averaged (PER_QA: a "Yes." counts as much as a sentence).
+    answer_loss: AnswerLoss = AnswerLoss.PER_TOKEN
+    # Among the yes/no QA of a sample's subset, as many "Yes." as "No." where the sample has both, so
+    # the projector cannot learn the prior ("No.") instead of the BEV.
+    balance_yes_no: bool = False
 
     def __post_init__(self) -> None:
         _check_categories("align.categories", self.categories)
@@ -139,6 +145,8 @@ class DistillConfig:
     detection_weight: float = 1.0
     categories: tuple[str, ...] = QA_CATEGORIES
     max_qa_per_sample: int | None = 8
+    answer_loss: AnswerLoss = AnswerLoss.PER_TOKEN  # as AlignConfig.answer_loss
+    balance_yes_no: bool = False  # as AlignConfig.balance_yes_no
 
     def __post_init__(self) -> None:
         _check_categories("distill.categories", self.categories)

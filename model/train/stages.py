@@ -56,7 +56,7 @@ from model.config import ConfigError, ModelConfig, apply_overrides, config_diff
 from model.data.atomic import staging_dir
 from model.data.drivelm import QA_CATEGORIES
 from model.data.split import SplitItem, TrainSplit, select_qa, spread
-from model.lm.bevlm import BevLM
+from model.lm.bevlm import AnswerLoss, BevLM
 from model.lm.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -107,7 +107,8 @@ def per_sample_detection(pred: DetectionOutput, samples_boxes: list, head: Detec
     losses = []
     for i, boxes in enumerate(samples_boxes):
         targets = build_targets([boxes], head.config)
-        one = DetectionOutput(heatmap=pred.heatmap[i : i + 1], regression=pred.regression[i : i + 1])
+        occupancy = pred.occupancy[i : i + 1] if pred.occupancy is not None else None
+        one = DetectionOutput(pred.heatmap[i : i + 1], pred.regression[i : i + 1], occupancy)
         losses.append(detection_loss(one, targets, head.config))
     return losses
 
@@ -238,6 +239,11 @@ class DetectStage(_StageBase):
                 "loss": float(total.detach()),
                 "heatmap": sum(float(x.heatmap.detach()) for x in losses),
                 "regression": sum(float(x.regression.detach()) for x in losses),
+                **(
+                    {"occupancy": sum(float(x.occupancy.detach()) for x in losses if x.occupancy is not None)}
+                    if self.detection.occupancy is not None
+                    else {}
+                ),
             },
         )
 
@@ -261,17 +267,20 @@ def validate_detection(
     model: ModelConfig,
     device,
 ) -> dict[str, float]:
-    heat, reg = [], []
+    heat, reg, occ = [], [], []
     with eval_mode(encoder), eval_mode(head), torch.no_grad():
         for item in items:
             bev = encode_items(encoder, split, [item], *_encoding(model), device)
             (loss,) = per_sample_detection(head(bev), [split.sample(item.token).boxes], head)
             heat.append(float(loss.heatmap))
             reg.append(float(loss.regression))
+            if loss.occupancy is not None:
+                occ.append(float(loss.occupancy))
     return {
         "det_heatmap": float(np.mean(heat)),
         "det_regression": float(np.mean(reg)),
-        "det_loss": float(np.mean(heat) + np.mean(reg)),
+        "det_loss": float(np.mean(heat) + np.mean(reg)),  # CenterPoint's two terms: comparable across runs
+        **({"det_occupancy": float(np.mean(occ))} if occ else {}),
         "det_samples": len(items),
     }
 
@@ -281,6 +290,8 @@ class _QAStage(_StageBase):
 
     categories: tuple[str, ...]
     max_qa: int | None
+    answer_loss: AnswerLoss
+    balance_yes_no: bool
 
     def _qa_loss(self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots) -> tuple[list[Tensor], int]:
         """Per-sample mean CE over each sample's packed QA (``BevLM.tokens``' input: BEV (B, C, H, W) or
@@ -288,10 +299,16 @@ class _QAStage(_StageBase):
         losses, n_qa = [], 0
         for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
             pairs = select_qa(
-                item.qa_in(self.categories), self.max_qa, self.config.seed, slot.epoch, item.token
+                item.qa_in(self.categories),
+                self.max_qa,
+                self.config.seed,
+                slot.epoch,
+                item.token,
+                balance_yes_no=self.balance_yes_no,
             )
             tokens = bevlm.tokens(bev[j : j + 1])  # (1, N, hidden)
-            losses.append(bevlm.loss(tokens, [[p.question for p in pairs]], [[p.answer for p in pairs]]))
+            questions, answers = [[p.question for p in pairs]], [[p.answer for p in pairs]]
+            losses.append(bevlm.loss(tokens, questions, answers, self.answer_loss))
             n_qa += len(pairs)
         return losses, n_qa
 
@@ -323,6 +340,7 @@ class AlignStage(_QAStage):
         self.bev = _frozen_bev(self.encoder, split, config.model, self.device, config.align.cache_bev)
         self.categories = config.align.categories
         self.max_qa = config.align.max_qa_per_sample
+        self.answer_loss, self.balance_yes_no = config.align.answer_loss, config.align.balance_yes_no
         self.items = split.with_qa(self.categories)
         self.llm_ref = self.llm
 
@@ -440,6 +458,7 @@ class DistillStage(_QAStage):
         self.bevlm.to(self.device)
         d = config.distill
         self.categories, self.max_qa = d.categories, d.max_qa_per_sample
+        self.answer_loss, self.balance_yes_no = d.answer_loss, d.balance_yes_no
         self.items = split.with_qa(self.categories)
         # A random decoder carries no LLM identity the viewer could check; its projector is not exported.
         self.llm_ref = None if random_aux else self.llm
