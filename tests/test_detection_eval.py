@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_devkit import VERSION, write_ring_split
 
@@ -81,12 +82,16 @@ def test_submission_box_follows_nuscenes_conventions(ring):
 
 
 def test_attributes_follow_class_and_speed():
-    assert attribute_for("car", 3.0) == "vehicle.moving" and attribute_for("bus", 0.0) == "vehicle.parked"
-    assert attribute_for("pedestrian", 1.2) == "pedestrian.moving"
-    assert attribute_for("bicycle", 0.1) == "cycle.without_rider"
+    def v(vx: float, vy: float = 0.0) -> np.ndarray:
+        return np.array([vx, vy])
+
     assert (
-        attribute_for("traffic_cone", 5.0) == "" and attribute_for("truck", float("nan")) == "vehicle.parked"
+        attribute_for("car", v(3.0)) == "vehicle.moving" and attribute_for("bus", v(0.0)) == "vehicle.parked"
     )
+    assert attribute_for("pedestrian", v(0.0, 1.2)) == "pedestrian.moving"
+    assert attribute_for("bicycle", v(0.1)) == "cycle.without_rider"  # below nuScenes' 0.2 m/s
+    assert attribute_for("traffic_cone", v(5.0)) == ""
+    assert attribute_for("truck", v(float("nan"))) == "vehicle.parked"
 
 
 def test_command_scores_ground_truth_and_refuses_a_bad_checkpoint(ring, tmp_path, capsys):

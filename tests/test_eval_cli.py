@@ -39,6 +39,7 @@ from model.eval.sections import (
     ExistenceSection,
     LanguageSection,
     OpenLoopSection,
+    PointingSection,
     QaResult,
     QaSelection,
     Sections,
@@ -124,6 +125,10 @@ def test_quick_scores_detection_with_the_devkit(quick):
     assert set(headline["detection_map"]) == {"baseline", "distilled"}
     assert headline["detection_map"]["distilled"] == detection["models"]["distilled"]["mAP"]
     assert {"baseline", "distilled", "majority", "probe", "detection_rule"} <= set(headline["existence_avg"])
+    for name in ("baseline", "distilled"):
+        pointing = json.loads((out / "results.json").read_text())["pointing"]["models"][name]
+        assert pointing["yes_questions"] >= 0 and "opposite_pairs" in pointing
+    assert "### Where the answers looked (pointing game)" in (out / "tables.md").read_text()
     lo, hi = headline["existence_ci_vs_majority"]["distilled"]
     assert lo <= headline["existence_avg"]["distilled"] - headline["existence_avg"]["majority"] <= hi
 
@@ -365,6 +370,7 @@ def _empty_sections() -> Sections:
         drivelm=DriveLMSection(DriveLMFile({}), {}, {}),
         ego3d=Ego3DSection([], {}, {}),
         detection=DetectionSection("none", {}, None, {}, {}),
+        pointing=PointingSection({}, {}),
         open_loop=OpenLoopSection({}, {}, {}, {}, {}),
         closed_loop=ClosedLoopSection({}, {}, {}, {}),
         projector_note="",

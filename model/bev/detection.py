@@ -15,15 +15,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.data.geometry import BevGrid
+from model.data.geometry import BevGrid, is_moving
 from model.data.sample import DETECTION_CLASSES, Box3D
 
 REGRESSION_NAMES = ("d_row", "d_col", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw", "vx", "vy")
 NUM_REGRESSION = len(REGRESSION_NAMES)
 VELOCITY_SLICE = slice(8, 10)
-# The occupancy branch's channels: the ten classes, then "some object moving faster than MOVING_SPEED_MPS".
+# The occupancy branch's channels: the ten classes, then "some moving object" (nuScenes' 0.2 m/s rule).
 OCCUPANCY_CHANNELS = (*DETECTION_CLASSES, "moving")
-MOVING_SPEED_MPS = 0.5
 
 
 @dataclass(frozen=True)
@@ -159,7 +158,8 @@ def build_targets(boxes_per_sample: list[tuple[Box3D, ...]], config: DetectionCo
     center_mask = np.zeros((b, grid.rows, grid.cols), dtype=bool)
     velocity_mask = np.zeros((b, grid.rows, grid.cols), dtype=bool)
     occupancy = np.zeros((b, len(OCCUPANCY_CHANNELS), grid.rows, grid.cols), dtype=np.float32)
-    cell_x, cell_y = grid.cell_to_ego(*np.meshgrid(np.arange(grid.rows), np.arange(grid.cols), indexing="ij"))
+    centres = grid.cell_centers_ego()  # (rows, cols, 2)
+    cell_x, cell_y = centres[..., 0], centres[..., 1]
     for i, boxes in enumerate(boxes_per_sample):
         for box in boxes:
             if box.detection_class is None:
@@ -209,7 +209,7 @@ def _paint_footprint(
     if 0 <= row < grid.rows and 0 <= col < grid.cols:
         inside[row, col] = True
     channels = [DETECTION_CLASSES.index(box.detection_class)]  # type: ignore[arg-type]
-    if math.isfinite(box.speed) and box.speed > MOVING_SPEED_MPS:
+    if is_moving(box.velocity_ego):
         channels.append(len(DETECTION_CLASSES))
     for ch in channels:
         occupancy[ch][inside] = 1.0

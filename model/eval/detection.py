@@ -32,7 +32,7 @@ from model.assemble import DetectorModel, load_detector
 from model.bev.detection import DetectedBox, DetectionHead, decode
 from model.bev.history import FrozenBev
 from model.data.atomic import atomic_write_text
-from model.data.geometry import yaw_to_quat
+from model.data.geometry import is_moving, yaw_to_quat
 from model.data.sample import DETECTION_CLASSES, Box3D, DataError, Sample
 from model.data.split import SplitItem, TrainSplit
 from model.lm.checkpoint import CheckpointError
@@ -40,7 +40,6 @@ from model.lm.checkpoint import CheckpointError
 REPO = Path(__file__).resolve().parents[2]
 DEVKIT_PYTHON = REPO / ".venv-devkit" / "bin" / "python"
 DEVKIT_SCRIPT = REPO / "scripts" / "devkit_detection.py"
-MOVING_MPS = 0.5  # a box faster than this is "moving" (CenterPoint's attribute rule uses 0.2-1 m/s)
 
 _VEHICLES = {"car", "truck", "bus", "trailer", "construction_vehicle"}
 _CYCLES = {"bicycle", "motorcycle"}
@@ -50,9 +49,10 @@ class DevkitError(RuntimeError):
     """nuscenes-devkit could not score a submission; the message says why."""
 
 
-def attribute_for(detection_class: str, speed_mps: float) -> str:
-    """nuScenes' attribute of a predicted box from its class and speed (the devkit scores it in mAAE)."""
-    moving = bool(np.isfinite(speed_mps) and speed_mps > MOVING_MPS)
+def attribute_for(detection_class: str, velocity_xy: np.ndarray) -> str:
+    """nuScenes' attribute of a predicted box from its class and velocity (the devkit scores it in
+    mAAE); moving is nuScenes' own rule (``geometry.is_moving``)."""
+    moving = is_moving(velocity_xy)
     if detection_class in _VEHICLES:
         return "vehicle.moving" if moving else "vehicle.parked"
     if detection_class == "pedestrian":
@@ -101,7 +101,7 @@ def prediction_boxes(sample: Sample, boxes: Sequence[DetectedBox]) -> list[dict]
             b.velocity,
             b.detection_class,
             b.score,
-            attribute_for(b.detection_class, float(np.hypot(*b.velocity[:2]))),
+            attribute_for(b.detection_class, b.velocity),
         )
         for b in boxes
     ]
@@ -127,7 +127,7 @@ def ground_truth_boxes(sample: Sample) -> list[dict]:
 
 
 def _gt_attribute(box: Box3D, cls: str) -> str:
-    return box.attributes[0] if box.attributes else attribute_for(cls, box.speed)
+    return box.attributes[0] if box.attributes else attribute_for(cls, box.velocity_ego)
 
 
 def submission(results: Mapping[str, list[dict]], use_camera: bool = True) -> dict:

@@ -111,6 +111,15 @@ def parse_existence_question(question: str) -> ExistenceQuery | None:
     return ExistenceQuery(parsed[0], parsed[1], view)
 
 
+def matching_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> list[SceneObject]:
+    """The objects ``query`` asks about: its class, its view sector and its status (any for "")."""
+    return [
+        o
+        for o in objects
+        if o.cls == query.cls and o.view == query.view and (query.status == "" or o.status == query.status)
+    ]
+
+
 def answer_from_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> bool | None:
     """The answer the (already range-filtered) annotations give, or None when they cannot tell.
 
@@ -118,7 +127,7 @@ def answer_from_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -
     asked one (any status for ""); an object of the class and view with unknown status (None) makes a
     "no" uncertain."""
     candidates = [o for o in objects if o.cls == query.cls and o.view == query.view]
-    if any(query.status == "" or o.status == query.status for o in candidates):
+    if matching_objects(query, candidates):
         return True
     if any(o.status is None for o in candidates):
         return None

@@ -85,8 +85,9 @@ QA_MODELS: tuple[str, ...] = (
 # The models that answer the DriveLM test file and Ego3D (the downsampling variants only need
 # existence and the language metrics).
 FULL_QA_MODELS: frozenset[str] = frozenset({"baseline", "distilled", "image_tokens"})
-# The models whose detection head is scored by nuscenes-devkit (the ablations share the baseline's).
-DETECTION_MODELS: tuple[str, ...] = ("baseline", "distilled")
+# The models the headline compares: their detection heads are scored by nuscenes-devkit (the ablations
+# share the baseline's) and their maps play the pointing game.
+HEADLINE_MODELS: tuple[str, ...] = ("baseline", "distilled")
 PLAN_MODELS: tuple[str, ...] = (
     "baseline",
     "distilled",

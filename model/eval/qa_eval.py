@@ -26,6 +26,7 @@ from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -53,6 +54,7 @@ from model.eval.baselines import (
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.existence import ExistenceQuestion, parse_existence_question
 from model.eval.language import challenge_test_file
+from model.lm.attribution import raw_attention
 
 T = TypeVar("T")
 
@@ -326,6 +328,24 @@ def ego3d_queries(items: Sequence[Ego3DItem], max_new_tokens: int) -> list[Query
 
 def parsed_answers(texts: Sequence[str]) -> list[bool | None]:
     return [parse_yes_no(t) for t in texts]
+
+
+@torch.no_grad()
+def answer_maps(vm: LoadedBevLm, store: BevStore, queries: Sequence[Query]) -> dict[Query, np.ndarray]:
+    """The map the viewer shows by default for each query's greedy answer: mean captured attention over
+    all layers and heads, attention sinks masked (``attribution.raw_attention``), on the token grid.
+
+    A pass of its own, after ``answer_queries``: capturing attention must not touch the scored answers."""
+    by_sample: dict[str, list[Query]] = {}
+    for query in dict.fromkeys(queries):
+        by_sample.setdefault(query.sample_token, []).append(query)
+    maps: dict[Query, np.ndarray] = {}
+    for token, asked in by_sample.items():
+        prefix = vm.model.prefill(vm.model.tokens(store.bev(vm, token)))
+        for query in asked:
+            reply = vm.model.answer(prefix, query.question, max_new_tokens=query.max_new_tokens)
+            maps[query] = raw_attention(reply).whole.numpy()  # (rows, cols)
+    return maps
 
 
 # ---------------------------------------------------------------------------------------------

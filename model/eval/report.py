@@ -20,8 +20,9 @@ from model.data.drivelm import iter_qa
 from model.data.sample import DETECTION_CLASSES
 from model.eval import plots
 from model.eval.claims import all_claims, noise_summary, verdict
-from model.eval.options import DETECTION_MODELS, QA_MODELS, Caps, EvalOptions
+from model.eval.options import HEADLINE_MODELS, QA_MODELS, Caps, EvalOptions
 from model.eval.planning import HORIZONS_S, SCENARIO_TYPES, MeanStd
+from model.eval.pointing import POINTING_TOLERANCE_M
 from model.eval.rows import (
     DOWNSAMPLING,
     downsampling_rows,
@@ -147,19 +148,68 @@ def build_tables(s: Sections, options: EvalOptions) -> dict[str, str]:
         ),
         "vqa_ablation": with_notes(vqa_ablation_table(vqa_rows(s)), _planning_notes(s, options)),
         "detection": detection_table(s),
+        "pointing": pointing_table(s),
     }
     return tables
+
+
+def pointing_table(s: Sections) -> str:
+    """Where the answers looked: the pointing game, the sector mass ratio and opposite-sector maps."""
+    headers = ["model", "pointing hit", "random cell of the sector", "Yes questions", "sector mass ratio"]
+    headers += ["opposite-sector correlation"]
+    cells = []
+    for name in HEADLINE_MODELS:
+        x = s.pointing.scores.get(name)
+        if x is None:
+            cells.append([name, s.pointing.missing.get(name, "not run"), "", "", "", ""])
+            continue
+        cells.append(
+            [
+                name,
+                _pct(x.hit_rate),
+                _pct(x.random_rate),
+                str(len(x.hits)),
+                _fixed(x.median_mass_ratio),
+                f"{_fixed(x.median_opposite_correlation)} ({len(x.opposite_correlations)} pairs)",
+            ]
+        )
+    notes = [
+        f"The map of each existence answer is the viewer's default (mean attention over all layers and "
+        f"heads, sinks masked) on the LLM's token grid. Pointing game: on the Yes questions, a hit when "
+        f"the most-attended cell's centre lies within {POINTING_TOLERANCE_M:g} m of an object the "
+        "question is about (its class, status and sector); the random column is a uniform cell of the "
+        "asked sector. On 10 m cells a map on the right cell can still miss an object 5 m from its "
+        "centre.",
+        "Sector mass ratio: the median over the existence questions of the map's share in the asked "
+        "sector over the sector's share of the grid (1: no preference). Opposite-sector correlation: the "
+        "median Pearson correlation of one class's maps asked about opposite sectors of one key frame "
+        "(near 1: the map is a position prior, not the question's).",
+    ]
+    return (
+        "### Where the answers looked (pointing game)\n\n"
+        + markdown_table(headers, cells)
+        + "\n\n"
+        + "".join(f"- {n}\n" for n in notes)
+    )
+
+
+def _pct(value: float) -> str:
+    return "—" if not math.isfinite(value) else f"{100 * value:.1f} %"
+
+
+def _fixed(value: float) -> str:
+    return "—" if not math.isfinite(value) else f"{value:.2f}"
 
 
 def detection_table(s: Sections) -> str:
     """mAP, NDS and per-class AP from nuscenes-devkit, the ground truth's own score first."""
     d = s.detection
-    rows = [("ground truth as prediction", d.ground_truth)] + [(n, d.scores.get(n)) for n in DETECTION_MODELS]
+    rows = [("ground truth as prediction", d.ground_truth)] + [(n, d.scores.get(n)) for n in HEADLINE_MODELS]
     headers = ["model", "mAP", "NDS", *(c.replace("_", " ") for c in DETECTION_CLASSES)]
     cells = []
     for name, scores in rows:
         if scores is None:
-            reason = d.missing.get(name if name in DETECTION_MODELS else "ground_truth", "not run")
+            reason = d.missing.get(name if name in HEADLINE_MODELS else "ground_truth", "not run")
             cells.append([name, reason, *[""] * (len(headers) - 2)])
             continue
         cells.append(

@@ -18,6 +18,7 @@ from model.eval.language import DriveLMScores, LanguageScores
 from model.eval.metrics import BinaryScores, ExistenceReport
 from model.eval.options import EvalOptions
 from model.eval.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
+from model.eval.pointing import POINTING_TOLERANCE_M
 from model.eval.rows import existence_frames
 from model.eval.sections import ModelFacts, Sections
 from model.eval.tables import CheckedClaim, paired_difference_ci
@@ -219,8 +220,11 @@ def headline_json(s: Sections) -> dict:
                 mine = [100.0 * c for c in correct["distilled"]]
                 theirs = [100.0 * c for c in correct[other]]
                 cis[other]["distilled"] = list(paired_difference_ci(mine, theirs, units=frames))
-    det = s.detection.scores
-    not_yet = "not measured yet: the pointing game and the map statistics are still to be built"
+    det, pointing = s.detection.scores, s.pointing.scores
+    hit = {n: x.hit_rate for n, x in pointing.items()}
+    if "distilled" in pointing:
+        hit["random"] = pointing["distilled"].random_rate  # the same questions for every model
+    not_yet = "not measured yet: the knock-out faithfulness of every answer is not part of the run"
     return {
         "existence_avg": avg,
         "existence_yes_recall": recall,
@@ -228,14 +232,18 @@ def headline_json(s: Sections) -> dict:
         "existence_ci_vs_probe": cis["probe"],
         "detection_map": {n: x.mean_ap for n, x in det.items()},
         "detection_nds": {n: x.nd_score for n, x in det.items()},
-        "pointing_hit": None,
+        "pointing_hit": numbers(hit, {n: "no question with a Yes answer and a matching object" for n in hit}),
         "faithful_share": None,
-        "sector_mass_ratio": None,
+        "sector_mass_ratio": numbers(
+            {n: x.median_mass_ratio for n, x in pointing.items()}, {n: "empty maps" for n in pointing}
+        ),
+        "opposite_sector_correlation": numbers(
+            {n: x.median_opposite_correlation for n, x in pointing.items()},
+            {n: "no key frame asks one class about opposite sectors" for n in pointing},
+        ),
         "train_wall_s": None,
         "null_reasons": {
-            "pointing_hit": not_yet,
             "faithful_share": not_yet,
-            "sector_mass_ratio": not_yet,
             "train_wall_s": "the shipped checkpoints' training did not record its pipeline wall time",
         },
         "notes": "existence in %, intervals of the paired difference in points, resampling key frames",
@@ -299,6 +307,29 @@ def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> 
                 ]
                 for n, texts in s.ego3d.texts.items()
             },
+        },
+        "pointing": {
+            "tolerance_m": POINTING_TOLERANCE_M,
+            "models": {
+                n: numbers(
+                    {
+                        "hit_rate": x.hit_rate,
+                        "random_hit_rate": x.random_rate,
+                        "yes_questions": len(x.hits),
+                        "median_sector_mass_ratio": x.median_mass_ratio,
+                        "median_opposite_correlation": x.median_opposite_correlation,
+                        "opposite_pairs": len(x.opposite_correlations),
+                    },
+                    {
+                        "hit_rate": "no question with a Yes answer and a matching object",
+                        "random_hit_rate": "no question with a Yes answer and a matching object",
+                        "median_sector_mass_ratio": "empty maps",
+                        "median_opposite_correlation": "no key frame asks one class about opposite sectors",
+                    },
+                )
+                for n, x in s.pointing.scores.items()
+            },
+            "not_run": s.pointing.missing,
         },
         "detection": {
             "split": s.detection.split_name,

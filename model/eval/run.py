@@ -35,6 +35,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import load_file
 
@@ -43,8 +44,10 @@ from model.config import ModelConfig
 from model.data.atomic import staging_dir, swap_dir
 from model.data.drivelm import DriveLMFile, iter_qa, load_drivelm, save_drivelm
 from model.data.ego3d import Ego3DItem, load_ego3d
+from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import TrainSplit, spread
 from model.data.world.generate import default_config, generate_split, split_exists
+from model.data.world.questions import frame_objects, view_sectors
 from model.eval.baselines import ProbeConfig
 from model.eval.closed_loop import ClosedLoopConfig, evaluate_closed_loop
 from model.eval.detection import (
@@ -56,7 +59,7 @@ from model.eval.detection import (
     write_submission,
 )
 from model.eval.ego3d_eval import ego3d_scores
-from model.eval.existence import ExistenceSet, collect_existence_questions
+from model.eval.existence import ExistenceSet, collect_existence_questions, matching_objects
 from model.eval.language import (
     DriveLMPrediction,
     DriveLMScores,
@@ -68,14 +71,17 @@ from model.eval.language import (
 )
 from model.eval.metrics import ExistenceReport, existence_report
 from model.eval.open_loop import evaluate_open_loop
-from model.eval.options import DETECTION_MODELS, FULL_QA_MODELS, PLAN_MODELS, QA_MODELS, Caps, EvalOptions
+from model.eval.options import FULL_QA_MODELS, HEADLINE_MODELS, PLAN_MODELS, QA_MODELS, Caps, EvalOptions
 from model.eval.planning import summarize_over_seeds
+from model.eval.pointing import MappedQuestion, pointing_scores
 from model.eval.qa_eval import (
     AnswerBook,
     Baseline,
     BaselineFit,
     BevStore,
     SampleFeatures,
+    Section,
+    answer_maps,
     answer_queries,
     drivelm_queries,
     drivelm_test_subset,
@@ -101,6 +107,7 @@ from model.eval.sections import (
     LanguageSection,
     ModelFacts,
     OpenLoopSection,
+    PointingSection,
     QaResult,
     QaSelection,
     Sections,
@@ -277,6 +284,7 @@ def run_qa(
     books: dict[str, AnswerBook] = {}
     facts: dict[str, ModelFacts] = {}
     detections: dict[str, dict[str, list[dict]]] = {}
+    maps: dict[str, tuple[BevGrid, list[np.ndarray]]] = {}
     baselines: dict[Baseline, list[bool]] = {}
     fit = None
     for name in QA_MODELS:
@@ -309,7 +317,13 @@ def run_qa(
             encoder_fingerprint=store.fingerprint(model),
             llm=llm.name,
         )
-        if name in DETECTION_MODELS and model.detection is not None and model.has_bev_tokens:
+        if name in HEADLINE_MODELS and model.has_bev_tokens:
+            start = time.perf_counter()
+            existence = selection.queries(caps, full=False)[Section.EXISTENCE]
+            by_query = answer_maps(model, store, existence)
+            maps[name] = (model.token_grid, [by_query[q] for q in existence])
+            progress.timed(f"existence maps {name}", time.perf_counter() - start)
+        if name in HEADLINE_MODELS and model.detection is not None and model.has_bev_tokens:
             start = time.perf_counter()
             detections[name] = detect_split(
                 model.detection, lambda item, m=model: store.bev(m, item.token), data.val
@@ -325,7 +339,41 @@ def run_qa(
         del model
     if "baseline" in missing:
         missing.setdefault("baselines", missing["baseline"])
-    return QaResult(selection, books, facts, baselines, fit, missing, llm.name, detections)
+    return QaResult(selection, books, facts, baselines, fit, missing, llm.name, detections, maps)
+
+
+def pointing_section(qa: QaResult, data: EvalData) -> PointingSection:
+    """The pointing game and the map statistics of each headline model on the selected existence
+    questions (``model.eval.pointing``), against the annotations each question's truth comes from."""
+    questions = qa.selection.existence
+    frames: dict[str, tuple[list, ViewSectors]] = {}
+    for token in {q.sample_token for q in questions}:
+        sample = data.val.sample(token)
+        sectors = view_sectors(sample)
+        frames[token] = (frame_objects(sample, sectors, {}), sectors)
+    scores, missing = {}, {}
+    for name in HEADLINE_MODELS:
+        if name not in qa.existence_maps:
+            missing[name] = qa.missing.get(name, "not run: no BEV-token maps")
+            continue
+        grid, heats = qa.existence_maps[name]
+        mapped = []
+        for q, heat in zip(questions, heats, strict=True):
+            objects, sectors = frames[q.sample_token]
+            targets = [o.xy for o in matching_objects(q.query, objects)]
+            mapped.append(
+                MappedQuestion(
+                    q.sample_token,
+                    q.query.cls,
+                    q.query.view,
+                    q.answer,
+                    heat,
+                    sectors.sector_mask(grid, q.query.view),
+                    np.array(targets, dtype=np.float64).reshape(-1, 2),
+                )
+            )
+        scores[name] = pointing_scores(mapped, grid)
+    return PointingSection(scores, missing)
 
 
 def detection_section(qa: QaResult, data: EvalData, progress: Progress) -> DetectionSection:
@@ -345,7 +393,7 @@ def detection_section(qa: QaResult, data: EvalData, progress: Progress) -> Detec
                 continue
             progress.timed(f"detection eval {name}", time.perf_counter() - start)
             progress.log(f"detection {name}: mAP {scores[name].mean_ap:.3f}, NDS {scores[name].nd_score:.3f}")
-    for name in DETECTION_MODELS:
+    for name in HEADLINE_MODELS:
         if name not in qa.detections and name not in missing:
             missing[name] = qa.missing.get(name, "not run: no detection head in the checkpoint")
     return DetectionSection(
@@ -635,6 +683,7 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
     drivelm = drivelm_section(qa, options.caps, progress)
     ego3d = ego3d_section(qa, options.caps)
     detection = detection_section(qa, data, progress)
+    pointing = pointing_section(qa, data)
     sections = Sections(
         qa=qa,
         existence=existence,
@@ -642,6 +691,7 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
         drivelm=drivelm,
         ego3d=ego3d,
         detection=detection,
+        pointing=pointing,
         open_loop=open_loop,
         closed_loop=closed_loop,
         projector_note=projector_provenance(entries["baseline"].directory),

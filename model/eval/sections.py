@@ -10,8 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from model.data.drivelm import DriveLMFile
 from model.data.ego3d import Ego3DItem
+from model.data.geometry import BevGrid
 from model.eval.detection import DetectionScores
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.existence import ExistenceQuestion, ExistenceSet
@@ -19,6 +22,7 @@ from model.eval.language import DriveLMPrediction, DriveLMScores, LanguageScores
 from model.eval.metrics import ExistenceReport
 from model.eval.options import Caps
 from model.eval.planning import ClosedLoopRun, L2Report, NcapOverSeeds
+from model.eval.pointing import PointingScores
 from model.eval.qa_eval import (
     AnswerBook,
     Baseline,
@@ -73,8 +77,11 @@ class QaResult:
     fit: BaselineFit | None
     missing: dict[str, str]  # model or "baselines" -> reason
     llm_name: str
-    # DETECTION_MODELS -> sample token -> nuScenes submission boxes, on every val key frame
+    # HEADLINE_MODELS -> sample token -> nuScenes submission boxes, on every val key frame
     detections: dict[str, dict[str, list[dict]]] = field(default_factory=dict)
+    # HEADLINE_MODELS -> (the token grid, the default map (rows, cols) of each selected existence
+    # question's answer, in question order)
+    existence_maps: dict[str, tuple[BevGrid, list[np.ndarray]]] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -122,6 +129,14 @@ class DetectionSection:
     missing: dict[str, str]  # model or "ground_truth" -> why it has no scores
 
 
+@dataclass(frozen=True)
+class PointingSection:
+    """Where the headline models' answers looked, on the existence questions (``model.eval.pointing``)."""
+
+    scores: dict[str, PointingScores]  # model -> scores
+    missing: dict[str, str]
+
+
 # ---------------------------------------------------------------------------------------------
 # 3. Planning
 
@@ -156,6 +171,7 @@ class Sections:
     drivelm: DriveLMSection
     ego3d: Ego3DSection
     detection: DetectionSection
+    pointing: PointingSection
     open_loop: OpenLoopSection
     closed_loop: ClosedLoopSection
     projector_note: str
