@@ -557,16 +557,17 @@ def _faith_markdown(views, pending: bool = False) -> str:
 def _single_card(view: HeatmapView) -> np.ndarray:
     """One BEV map (ego facing up) over its colour bar."""
     scale = ColorScale(0.0, 1.0)
-    bev = render_bev_image(view.bev_map, scale, TURBO, view.grid)
+    bev = render_bev_image(view.bev_map, scale, TURBO, view.grid, view.boxes)
     return _stack([bev, _colorbar(TURBO, scale, "attention", bev.shape[1])], axis=0)
 
 
 def _compare_card(compare: CompareView) -> np.ndarray:
     """Baseline | distilled on their shared scale; below, the difference and both colour bars."""
     grid = compare.distilled.grid
-    base = render_bev_image(compare.baseline.bev_map, compare.scale, TURBO, grid)
-    dist = render_bev_image(compare.distilled.bev_map, compare.scale, TURBO, grid)
-    diff = render_bev_image(compare.difference, compare.diff_scale, DIVERGING, grid)
+    boxes = compare.distilled.boxes
+    base = render_bev_image(compare.baseline.bev_map, compare.scale, TURBO, grid, boxes)
+    dist = render_bev_image(compare.distilled.bev_map, compare.scale, TURBO, grid, boxes)
+    diff = render_bev_image(compare.difference, compare.diff_scale, DIVERGING, grid, boxes)
     w = base.shape[1]
     top = _stack([_captioned(base, "baseline"), _captioned(dist, "distilled")], axis=1)
     bars = _stack(

@@ -26,8 +26,9 @@ from app.heatmap import (
     shared_scale,
     symmetric_scale,
 )
-from app.overlays import camera_mosaic
-from model.data.geometry import BevGrid
+from app.overlays import box_color, camera_mosaic
+from model.data.geometry import BevGrid, footprints
+from model.data.sample import Box3D
 
 REPORT_TILE_SIZE = (480, 270)  # per camera in the mosaic; keeps a report of ~20 questions a few MB
 BEV_IMAGE_PX = 300  # rendered side of a BEV map
@@ -61,6 +62,7 @@ class ReportEntry:
     answers: tuple[ModelAnswer, ...]
     ground_truth: str | None = None
     bev_extent: BevGrid = field(default_factory=BevGrid)  # metric range of the maps (ego marker)
+    boxes: tuple[Box3D, ...] = ()  # the key frame's ground truth (ego frame), outlined on every map
 
 
 def build_report(entries: Sequence[ReportEntry], title: str = "BEVLM Viewer session") -> str:
@@ -116,20 +118,36 @@ def _entry_html(number: int, entry: ReportEntry) -> str:
         parts.append('<div class="maps">')
         scale = shared_scale(*(m for _, m in maps))
         for name, bev_map in maps:
-            parts.append(_bev_figure(f"{name} attention", bev_map, scale, TURBO, entry.bev_extent))
+            parts.append(
+                _bev_figure(f"{name} attention", bev_map, scale, TURBO, entry.bev_extent, entry.boxes)
+            )
         if len(maps) == 2:
             (name0, map0), (name1, map1) = maps
             diff = difference_map(map1, map0)
             parts.append(
-                _bev_figure(f"{name1} − {name0}", diff, symmetric_scale(diff), DIVERGING, entry.bev_extent)
+                _bev_figure(
+                    f"{name1} − {name0}",
+                    diff,
+                    symmetric_scale(diff),
+                    DIVERGING,
+                    entry.bev_extent,
+                    entry.boxes,
+                )
             )
         parts.append("</div>")
     parts.append("</section>")
     return "\n".join(parts)
 
 
-def _bev_figure(caption: str, bev_map: np.ndarray, scale: ColorScale, cmap: Colormap, extent: BevGrid) -> str:
-    image = render_bev_image(bev_map, scale, cmap, extent)
+def _bev_figure(
+    caption: str,
+    bev_map: np.ndarray,
+    scale: ColorScale,
+    cmap: Colormap,
+    extent: BevGrid,
+    boxes: Sequence[Box3D] = (),
+) -> str:
+    image = render_bev_image(bev_map, scale, cmap, extent, boxes)
     label = f"{caption} (scale {scale.vmin:.3g} to {scale.vmax:.3g}; ego facing up)"
     return (
         f'<figure><img alt="{_escape(caption)}" src="{_data_uri(image, ".png")}">'
@@ -138,13 +156,19 @@ def _bev_figure(caption: str, bev_map: np.ndarray, scale: ColorScale, cmap: Colo
 
 
 def render_bev_image(
-    bev_map: np.ndarray, scale: ColorScale, cmap: Colormap = TURBO, extent: BevGrid | None = None
+    bev_map: np.ndarray,
+    scale: ColorScale,
+    cmap: Colormap = TURBO,
+    extent: BevGrid | None = None,
+    boxes: Sequence[Box3D] = (),
 ) -> np.ndarray:
     """(rows, cols) map -> (BEV_IMAGE_PX, BEV_IMAGE_PX, 3) RGB, ego facing up, with the ego drawn as a
-    white triangle at its position in ``extent``'s range."""
+    white triangle at its position in ``extent``'s range and the footprints of ``boxes`` (ground truth,
+    ego frame) outlined in their class colours, so one can see whether the attention lies on them."""
     rgb, _ = colorize(bev_map, scale, cmap)  # (rows, cols, 3)
     image = cv2.resize(rgb, (BEV_IMAGE_PX, BEV_IMAGE_PX), interpolation=cv2.INTER_NEAREST)
     extent = extent if extent is not None else BevGrid()
+    _draw_footprints(image, boxes, extent)
     # Pixel of the ego origin: the fraction of the range in front of / left of it.
     v = extent.x_range[1] / (extent.x_range[1] - extent.x_range[0]) * BEV_IMAGE_PX
     u = extent.y_range[1] / (extent.y_range[1] - extent.y_range[0]) * BEV_IMAGE_PX
@@ -152,6 +176,22 @@ def render_bev_image(
     cv2.fillPoly(image, [triangle], (255, 255, 255))
     cv2.polylines(image, [triangle], True, (0, 0, 0), 1, cv2.LINE_AA)
     return image
+
+
+def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid) -> None:
+    """Outline each box's footprint on ``image`` (a BEV picture of ``extent``, ego facing up) in place:
+    a dark under-stroke, then the class colour on top, legible over any heatmap colour."""
+    px_per_m_v = image.shape[0] / (extent.x_range[1] - extent.x_range[0])
+    px_per_m_u = image.shape[1] / (extent.y_range[1] - extent.y_range[0])
+    for box in boxes:
+        corners_ego = footprints(
+            np.asarray(box.center_ego[:2])[None], np.array([box.yaw_ego]), *box.size_lwh[:2]
+        )[0]  # (4, 2) ego x, y
+        u = (extent.y_range[1] - corners_ego[:, 1]) * px_per_m_u  # image column: ego +y is left
+        v = (extent.x_range[1] - corners_ego[:, 0]) * px_per_m_v  # image row: ego +x is up
+        polygon = np.round(np.stack([u, v], axis=1)).astype(np.int32)
+        cv2.polylines(image, [polygon], True, (0, 0, 0), 4, cv2.LINE_AA)
+        cv2.polylines(image, [polygon], True, box_color(box), 2, cv2.LINE_AA)
 
 
 def _escape(text: str) -> str:

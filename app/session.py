@@ -39,7 +39,7 @@ from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
 from model.data.geometry import BevGrid
 from model.data.nuscenes import NuScenes, SceneInfo
-from model.data.sample import DataError, Sample
+from model.data.sample import Box3D, DataError, Sample
 from model.lm.attribution import AttributionMap
 
 log = logging.getLogger(__name__)
@@ -145,6 +145,7 @@ class HeatmapView:
     grid: BevGrid  # the token grid with the encoder's metric extent
     faithfulness: float | None
     bev_share: float  # fraction of the attention/relevance that lands on BEV tokens at all
+    boxes: tuple[Box3D, ...] = ()  # the sample's ground truth (ego frame), outlined on the map
 
 
 @dataclass(frozen=True, eq=False)
@@ -630,6 +631,7 @@ class Session:
             grid=vm.token_grid,
             faithfulness=faith,
             bev_share=share,
+            boxes=tuple(self.backend.sample(record.result.sample_token).boxes),
         )
 
     def compare(self, with_faithfulness: bool = True) -> CompareView | None:
@@ -765,6 +767,7 @@ class Session:
                     answers=answers,
                     ground_truth=result.ground_truth,
                     bev_extent=grid,
+                    boxes=tuple(sample.boxes),
                 )
             )
         return build_report(entries)

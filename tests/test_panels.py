@@ -13,6 +13,7 @@ import viser
 from test_session import YES_NO_Q, make_backend, write_tiny_split
 
 from app.chat import escape_markdown
+from app.overlays import CLASS_COLORS
 from app.panels import WHOLE_ANSWER, TabUi
 from app.session import Backend
 
@@ -70,6 +71,9 @@ def test_ask_puts_the_answer_in_the_chat_and_updates_the_heatmap(ui):
     heat = ui.scene_view.heatmap
     assert heat.visible and heat.image.ndim == 3 and heat.image.shape[2] == 4 and heat.image[..., 3].max() > 0
     assert ui.map_image.visible and "faithfulness" in ui.faithfulness.content
+    # The map carries the key frame's ground-truth footprints (three cars) in the car colour.
+    car = np.array(CLASS_COLORS["car"], dtype=np.uint8)
+    assert int(np.all(ui.map_image.image == car, axis=2).sum()) > 20
     assert ui.token_dropdown.options[0] == WHOLE_ANSWER and not ui.token_dropdown.disabled
     assert not np.array_equal(before, ui.mosaic.image)  # the heatmap is projected into the cameras
 

@@ -90,3 +90,32 @@ def test_empty_session_still_gives_a_document() -> None:
     parsed = _parse(build_report([], title="A <title>"))
     assert "html" in parsed.tags and not parsed.img_srcs
     assert "A <title>" in "".join(parsed.text)
+
+
+def test_bev_maps_outline_the_ground_truth_footprints() -> None:
+    from app.heatmap import ColorScale
+    from app.overlays import CLASS_COLORS
+    from app.report import BEV_IMAGE_PX, render_bev_image
+    from model.data.geometry import BevGrid
+    from model.data.sample import Box3D
+
+    grid = BevGrid(rows=10, cols=10)
+    car = Box3D(
+        token="car", center_ego=np.array([25.6, -10.24, 0.8]), size_lwh=np.array([12.0, 6.0, 1.6]),
+        yaw_ego=0.0, category="vehicle.car", attributes=(), velocity_ego=np.zeros(2), instance_token="c",
+    )  # fmt: skip
+    blank = render_bev_image(np.zeros((10, 10)), ColorScale(0.0, 1.0), extent=grid)
+    drawn = render_bev_image(np.zeros((10, 10)), ColorScale(0.0, 1.0), extent=grid, boxes=[car])
+    changed = np.any(drawn != blank, axis=2)  # (px, px)
+    rows, cols = np.nonzero(changed)
+    px_per_m = BEV_IMAGE_PX / 102.4
+    # The outline spans the footprint: 12 m along x (image rows), 6 m along y (image columns), centred on
+    # ego (25.6, -10.24), i.e. above the ego and to its right.
+    stroke_m = 8 / px_per_m  # the 4 px under-stroke and anti-aliasing on both sides
+    assert 12.0 <= (rows.max() - rows.min()) / px_per_m <= 12.0 + stroke_m
+    assert 6.0 <= (cols.max() - cols.min()) / px_per_m <= 6.0 + stroke_m
+    assert (
+        abs(rows.mean() - (51.2 - 25.6) * px_per_m) < 3 and abs(cols.mean() - (51.2 + 10.24) * px_per_m) < 3
+    )
+    colours = {tuple(int(c) for c in drawn[r, k]) for r, k in zip(rows, cols, strict=True)}
+    assert CLASS_COLORS["car"] in colours
