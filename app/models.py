@@ -17,7 +17,6 @@ from model.assemble import LoadedBevLm, ModelLoadError, load_bevlm
 from model.lm.llm import LoadedLlm
 
 BASELINE, DISTILLED = "baseline", "distilled"
-MODEL_NAMES: tuple[str, str] = (BASELINE, DISTILLED)
 
 
 @dataclass(frozen=True, eq=False)

@@ -18,7 +18,6 @@ naming the directory and the reason; nothing here falls back to random weights.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,6 +95,16 @@ def checkpoint_planner_config(info: CheckpointInfo) -> PlannerConfig:
     return apply_overrides(PlannerConfig(), plan.get("planner", {}), f"{where}.planner")
 
 
+def build_head(name: str, info: CheckpointInfo, config: ModelConfig) -> nn.Module | None:
+    """The training head ``name`` ("detection", "planner") shaped as ``info``'s checkpoint stores it,
+    or None for a module that is no head."""
+    if name == "detection":
+        return DetectionHead(config.detection)
+    if name == "planner":
+        return PlannerHead(checkpoint_planner_config(info))
+    return None
+
+
 @dataclass(frozen=True, eq=False)  # holds modules: compare by identity
 class LoadedBevLm:
     """A checkpoint's BEVLM in eval mode, with the config it was trained with and the heads it carries."""
@@ -151,14 +160,12 @@ def load_bevlm(name: str, directory: Path, llm: LoadedLlm) -> LoadedBevLm:
         modules: dict[str, nn.Module] = dict(model.trainable_modules())
         heads: dict[str, nn.Module] = {}
         for extra in set(info.modules) - set(modules):
-            if extra == "detection":
-                heads[extra] = DetectionHead(config.detection)
-            elif extra == "planner":
-                heads[extra] = PlannerHead(checkpoint_planner_config(info))
-            else:
+            head = build_head(extra, info, config)
+            if head is None:
                 raise ModelLoadError(
                     f"--{name} {directory}: checkpoint holds module {extra!r}, which no BEVLM has"
                 )
+            heads[extra] = head
         load_checkpoint(directory, {**modules, **heads}, llm)
     except ModelLoadError:
         raise  # already names the checkpoint
@@ -189,11 +196,7 @@ class PlanningModel:
 
 
 def _encoder_and_head(
-    checkpoint: Path,
-    head_name: str,
-    build_head: Callable[[CheckpointInfo, ModelConfig], nn.Module],
-    why: str,
-    hint: str = "",
+    checkpoint: Path, head_name: str, why: str, hint: str = ""
 ) -> tuple[BevEncoder, nn.Module, ModelConfig]:
     """A checkpoint's encoder and one head, loaded strictly and alone (no LLM), in eval mode on the CPU."""
     info = read_checkpoint_info(checkpoint)
@@ -204,7 +207,8 @@ def _encoder_and_head(
             f"(it holds {list(info.modules)}{hint})"
         )
     config = checkpoint_model_config(info)
-    encoder, head = BevEncoder(config.encoder), build_head(info, config)
+    encoder, head = BevEncoder(config.encoder), build_head(head_name, info, config)
+    assert head is not None, head_name
     load_checkpoint(checkpoint, {"encoder": encoder, head_name: head}, subset=True)
     return encoder.eval(), head.eval(), config
 
@@ -213,11 +217,7 @@ def load_planner(checkpoint: Path, device: torch.device | str = "cpu") -> Planni
     """Encoder + planner of a ``plan`` stage artifact; its other modules (and the LLM) are not loaded."""
     checkpoint = Path(checkpoint)
     encoder, planner, config = _encoder_and_head(
-        checkpoint,
-        "planner",
-        lambda info, _: PlannerHead(checkpoint_planner_config(info)),
-        "a planning evaluation",
-        "; train the plan stage on it first",
+        checkpoint, "planner", "a planning evaluation", "; train the plan stage on it first"
     )
     return PlanningModel(encoder.to(device), planner.to(device), config, checkpoint)  # type: ignore[arg-type]
 
@@ -235,9 +235,7 @@ class DetectorModel:
 def load_detector(checkpoint: Path, device: torch.device | str = "cpu") -> DetectorModel:
     """Encoder + detection head of any stage's artifact."""
     checkpoint = Path(checkpoint)
-    encoder, head, config = _encoder_and_head(
-        checkpoint, "detection", lambda _, model: DetectionHead(model.detection), "detection"
-    )
+    encoder, head, config = _encoder_and_head(checkpoint, "detection", "detection")
     return DetectorModel(encoder.to(device), head.to(device), config, checkpoint)  # type: ignore[arg-type]
 
 

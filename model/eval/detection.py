@@ -33,7 +33,7 @@ from model.bev.detection import DetectedBox, DetectionHead, decode
 from model.bev.history import FrozenBev
 from model.data.atomic import atomic_write_text
 from model.data.geometry import is_moving, yaw_to_quat
-from model.data.sample import DETECTION_CLASSES, Box3D, DataError, Sample
+from model.data.sample import DETECTION_CLASSES, DataError, Sample
 from model.data.split import SplitItem, TrainSplit
 from model.lm.checkpoint import CheckpointError
 
@@ -117,17 +117,13 @@ def ground_truth_boxes(sample: Sample) -> list[dict]:
         cls = box.detection_class
         if cls is None or box.num_lidar_pts == 0:
             continue
-        attribute = _gt_attribute(box, cls)
+        attribute = box.attributes[0] if box.attributes else attribute_for(cls, box.velocity_ego)
         out.append(
             _global_box(
                 sample, box.center_ego, box.size_lwh, box.yaw_ego, box.velocity_ego, cls, 1.0, attribute
             )
         )
     return out
-
-
-def _gt_attribute(box: Box3D, cls: str) -> str:
-    return box.attributes[0] if box.attributes else attribute_for(cls, box.velocity_ego)
 
 
 def submission(results: Mapping[str, list[dict]], use_camera: bool = True) -> dict:

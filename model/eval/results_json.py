@@ -18,7 +18,7 @@ from model.eval.language import DriveLMScores, LanguageScores
 from model.eval.metrics import BinaryScores, ExistenceReport
 from model.eval.options import EvalOptions
 from model.eval.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
-from model.eval.pointing import POINTING_TOLERANCE_M
+from model.eval.pointing import POINTING_TOLERANCE_M, PointingScores
 from model.eval.rows import existence_frames
 from model.eval.sections import ModelFacts, Sections
 from model.eval.tables import CheckedClaim, paired_difference_ci
@@ -205,12 +205,42 @@ def settings_json(options: EvalOptions) -> dict:
     return settings
 
 
+NO_YES_TARGETS = "no question with a Yes answer and a matching object"
+EMPTY_MAPS = "empty maps"
+NO_OPPOSITE_PAIRS = "no key frame asks one class about opposite sectors"
+
+
+def pointing_json(scores: PointingScores) -> dict:
+    return numbers(
+        {
+            "hit_rate": scores.hit_rate,
+            "random_hit_rate": scores.random_rate,
+            "yes_questions": len(scores.hits),
+            "median_sector_mass_ratio": scores.median_mass_ratio,
+            "median_opposite_correlation": scores.median_opposite_correlation,
+            "opposite_pairs": len(scores.opposite_correlations),
+        },
+        {
+            "hit_rate": NO_YES_TARGETS,
+            "random_hit_rate": NO_YES_TARGETS,
+            "median_sector_mass_ratio": EMPTY_MAPS,
+            "median_opposite_correlation": NO_OPPOSITE_PAIRS,
+        },
+    )
+
+
 def headline_json(s: Sections) -> dict:
     """The figures a reader looks at first (the goals of a model that sees), each null explained."""
     reports, correct = s.existence.reports, s.existence.correct
     frames = existence_frames(s)
     # headline key -> the existence report's name (the baselines by their Baseline value)
-    names = {n: n for n in ("baseline", "distilled", "majority", "probe")} | {"detection_rule": "detection"}
+    names = {
+        "baseline": "baseline",
+        "distilled": "distilled",
+        "majority": "majority",
+        "probe": "probe",
+        "detection_rule": "detection",
+    }
     avg = {k: 100 * reports[v].overall.accuracy for k, v in names.items() if v in reports}
     recall = {n: reports[n].overall.recall for n in ("baseline", "distilled") if n in reports}
     cis: dict[str, dict[str, list[float]]] = {"majority": {}, "probe": {}}
@@ -232,14 +262,14 @@ def headline_json(s: Sections) -> dict:
         "existence_ci_vs_probe": cis["probe"],
         "detection_map": {n: x.mean_ap for n, x in det.items()},
         "detection_nds": {n: x.nd_score for n, x in det.items()},
-        "pointing_hit": numbers(hit, {n: "no question with a Yes answer and a matching object" for n in hit}),
+        "pointing_hit": numbers(hit, {n: NO_YES_TARGETS for n in hit}),
         "faithful_share": None,
         "sector_mass_ratio": numbers(
-            {n: x.median_mass_ratio for n, x in pointing.items()}, {n: "empty maps" for n in pointing}
+            {n: x.median_mass_ratio for n, x in pointing.items()}, {n: EMPTY_MAPS for n in pointing}
         ),
         "opposite_sector_correlation": numbers(
             {n: x.median_opposite_correlation for n, x in pointing.items()},
-            {n: "no key frame asks one class about opposite sectors" for n in pointing},
+            {n: NO_OPPOSITE_PAIRS for n in pointing},
         ),
         "train_wall_s": None,
         "null_reasons": {
@@ -310,25 +340,7 @@ def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> 
         },
         "pointing": {
             "tolerance_m": POINTING_TOLERANCE_M,
-            "models": {
-                n: numbers(
-                    {
-                        "hit_rate": x.hit_rate,
-                        "random_hit_rate": x.random_rate,
-                        "yes_questions": len(x.hits),
-                        "median_sector_mass_ratio": x.median_mass_ratio,
-                        "median_opposite_correlation": x.median_opposite_correlation,
-                        "opposite_pairs": len(x.opposite_correlations),
-                    },
-                    {
-                        "hit_rate": "no question with a Yes answer and a matching object",
-                        "random_hit_rate": "no question with a Yes answer and a matching object",
-                        "median_sector_mass_ratio": "empty maps",
-                        "median_opposite_correlation": "no key frame asks one class about opposite sectors",
-                    },
-                )
-                for n, x in s.pointing.scores.items()
-            },
+            "models": {n: pointing_json(x) for n, x in s.pointing.scores.items()},
             "not_run": s.pointing.missing,
         },
         "detection": {

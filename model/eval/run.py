@@ -80,7 +80,6 @@ from model.eval.qa_eval import (
     BaselineFit,
     BevStore,
     SampleFeatures,
-    Section,
     answer_maps,
     answer_queries,
     drivelm_queries,
@@ -309,6 +308,13 @@ def run_qa(
         except Exception as e:
             missing[name] = _failed(e, progress)
             continue
+        book = books[name]
+        detail = ", ".join(f"{s.value} {t:.1f} s" for s, t in book.answer_s.items())
+        progress.timed(f"qa {name}", time.perf_counter() - start)
+        progress.log(
+            f"qa {name}: {book.samples} samples, encode {book.encode_s:.1f} s, "
+            f"prefill {book.prefill_s:.1f} s, answers: {detail}"
+        )
         # Image tokens come from the backbone alone (the paper's I_UniAD "40M" vs B_UniAD "44M").
         encoder = model.model.encoder if model.has_bev_tokens else model.model.encoder.backbone
         facts[name] = ModelFacts(
@@ -319,7 +325,7 @@ def run_qa(
         )
         if name in HEADLINE_MODELS and model.has_bev_tokens:
             start = time.perf_counter()
-            existence = selection.queries(caps, full=False)[Section.EXISTENCE]
+            existence = existence_queries(selection.existence, caps.yes_no_tokens)
             by_query = answer_maps(model, store, existence)
             maps[name] = (model.token_grid, [by_query[q] for q in existence])
             progress.timed(f"existence maps {name}", time.perf_counter() - start)
@@ -329,13 +335,6 @@ def run_qa(
                 model.detection, lambda item, m=model: store.bev(m, item.token), data.val
             )
             progress.timed(f"detections {name}", time.perf_counter() - start)
-        book = books[name]
-        detail = ", ".join(f"{s.value} {t:.1f} s" for s, t in book.answer_s.items())
-        progress.timed(f"qa {name}", time.perf_counter() - start)
-        progress.log(
-            f"qa {name}: {book.samples} samples, encode {book.encode_s:.1f} s, "
-            f"prefill {book.prefill_s:.1f} s, answers: {detail}"
-        )
         del model
     if "baseline" in missing:
         missing.setdefault("baselines", missing["baseline"])
