@@ -26,6 +26,7 @@ from app.config import (  # noqa: E402
     DEFAULT_HOST,
     DEFAULT_PORT,
     DEMO_DATAROOT,
+    EXPOSED_ADVICE,
     ConfigError,
     ServeConfig,
     is_loopback,
@@ -71,11 +72,31 @@ def parse_args(argv: list[str] | None) -> ServeConfig:
     )
     parser.add_argument("--max-new-tokens", type=int, default=32, help="longest answer, in tokens")
     parser.add_argument("--threads", type=int, default=min(4, os.cpu_count() or 1), help="torch CPU threads")
+    parser.add_argument(
+        "--no-packed",
+        dest="packed",
+        action="store_false",
+        help="decode on the LLM's fp32 weights instead of its 4-bit form (slower; the reference path)",
+    )
+    parser.add_argument(
+        "--job-timeout",
+        type=float,
+        default=300.0,
+        help="seconds before a model call is given up (default 300)",
+    )
+    parser.add_argument(
+        "--memory-cap-gb",
+        type=float,
+        default=4.0,
+        help="refuse a where-it-looked map whose memory estimate is larger (default 4)",
+    )
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: must be between 0 and 65535")
     if args.max_new_tokens < 1 or args.threads < 1:
         raise ConfigError("--max-new-tokens and --threads must be >= 1")
+    if not (args.job_timeout > 0 and args.memory_cap_gb > 0):
+        raise ConfigError("--job-timeout and --memory-cap-gb must be > 0")
     return ServeConfig(
         dataroot=args.dataroot,
         version=args.version,
@@ -87,6 +108,9 @@ def parse_args(argv: list[str] | None) -> ServeConfig:
         port=args.port,
         max_new_tokens=args.max_new_tokens,
         threads=args.threads,
+        packed=args.packed,
+        job_timeout_s=args.job_timeout,
+        memory_cap_gb=args.memory_cap_gb,
     )
 
 
@@ -124,6 +148,7 @@ def start(config: ServeConfig):
             "can use the viewer and its compute",
             file=sys.stderr,
         )
+        print(f"advice: {EXPOSED_ADVICE}", file=sys.stderr)
     if config.is_demo:  # generated on first start (with a progress bar); a no-op once complete
         try:
             from model.data.world.generate import ensure_demo
@@ -136,12 +161,13 @@ def start(config: ServeConfig):
 
     torch.set_num_threads(config.threads)
     from app.models import ModelLoadError, load_models
+    from app.qa import QaLimits
     from app.session import Backend, read_split
     from model.data.sample import DataError
     from model.lm.llm import llm_spec_from_arg, load_llm
 
     try:
-        spec = llm_spec_from_arg(config.llm)
+        spec = llm_spec_from_arg(config.llm, packed=config.packed)
     except ValueError as e:
         raise ConfigError(str(e)) from e
     try:  # before the LLM: bad data should not wait for a model to load
@@ -166,6 +192,9 @@ def start(config: ServeConfig):
             queue_size=config.queue_size,
             waiting_line=config.waiting_line,
             cache_entries=config.cache_entries,
+            limits=QaLimits(
+                job_timeout_s=config.job_timeout_s, memory_cap_bytes=round(config.memory_cap_gb * 2**30)
+            ),
         )
     except DataError as e:
         raise ConfigError(f"--dataroot {paths.dataroot}: {e}") from e

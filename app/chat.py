@@ -80,6 +80,7 @@ class Turn:
     sample_token: str
     replies: tuple[ModelReply, ...]
     ground_truth: str | None = None
+    where: str = ""  # the scene and key frame asked about, e.g. "scene-0000 · key frame 3"
 
 
 @dataclass
@@ -95,6 +96,8 @@ class Conversation:
         """The chat panel's content; ``pending`` shows a question the model is still working on."""
         parts: list[str] = []
         for turn in self.turns:
+            if turn.where:
+                parts.append(f"_{escape_markdown(turn.where)}_")
             parts.append(f"**Q:** {escape_markdown(turn.question)}")
             for reply in turn.replies:
                 # Words, not emoji: headless and minimal browsers often lack an emoji font.

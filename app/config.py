@@ -20,6 +20,15 @@ DEFAULT_BASELINE = CHECKPOINTS / "baseline"
 DEFAULT_DISTILLED = CHECKPOINTS / "distilled"
 DEFAULT_HOST = "127.0.0.1"  # loopback: the demo is not meant to be reachable from the network
 DEFAULT_PORT = 8080
+# viser 1.1.1 has no hook to check a request before its page or websocket is served (the server's
+# arguments are host, port, label and verbose; the HTTP and websocket handlers are internal), so the
+# viewer cannot ask for an access secret itself. What to do instead, printed with the --host warning:
+EXPOSED_ADVICE = (
+    "viser has no access control: to show a demo on a LAN, keep the default 127.0.0.1 and let viewers in "
+    "through an SSH tunnel (ssh -N -L 8080:127.0.0.1:8080 USER@THIS-MACHINE, then open "
+    "http://127.0.0.1:8080) or a reverse proxy that asks for a password over HTTPS and forwards "
+    "websockets (see the README)"
+)
 
 
 class ConfigError(ValueError):
@@ -41,6 +50,10 @@ class ServeConfig:
     queue_size: int = 4  # pending model jobs before questions wait in line
     waiting_line: int = 16  # questions that may wait for a queue slot, in arrival order, before "busy"
     threads: int = 2  # torch CPU threads
+    # Decode with the LLM's linears in 4-bit form (model.lm.packed); False: the fp32 path throughout.
+    packed: bool = True
+    job_timeout_s: float = 300.0  # a model call running longer is given up (see app.qa.QaLimits)
+    memory_cap_gb: float = 4.0  # maps whose memory estimate is larger are refused (app.qa.QaLimits)
 
     @property
     def is_demo(self) -> bool:

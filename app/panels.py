@@ -22,11 +22,22 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import viser
+from viser import uplot
 
 from app.chat import escape_markdown, safe_text
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
-from app.overlays import camera_mosaic
-from app.qa import Method
+from app.models import BASELINE, DISTILLED
+from app.overlays import camera_mosaic, overlay_sample
+from app.probes import OBJECT_QUESTIONS, CounterfactualView, MoveAlongLane, MoveTo, RemoveObject, TagLink
+from app.replay import (
+    HAZARD,
+    SCENARIO_KINDS,
+    VIEWER_CONFIG,
+    ScenarioReplay,
+    boxes_at,
+    speed_series,
+    xy_global_to_start_ego,
+)
 from app.report import render_bev_image
 from app.scene3d import SceneView, describe_box
 from app.session import (
@@ -41,12 +52,14 @@ from app.session import (
     TurnResult,
     TurnStatus,
 )
-from model.data.sample import Box3D, DataError
+from model.data.sample import Box3D, DataError, Sample
+from model.lm.attribution import MapMethod
 
 log = logging.getLogger(__name__)
 
 PLAY_INTERVAL_S = 0.5  # nuScenes key frames are 2 Hz: play at recorded speed
 WHOLE_ANSWER = "whole answer"
+NO_BOX = "_Click a box (or a camera image in the 3D view)._"
 PICK_QUESTION = "— pick a DriveLM question —"
 NO_QUESTIONS = "— no DriveLM questions for this key frame —"
 GROUND_LABELS = {
@@ -55,6 +68,8 @@ GROUND_LABELS = {
     GroundMap.DISTILLED: "distilled",
 }
 BRAND_RGB = (44, 110, 190)
+REPLAY_RGB = {BASELINE: (230, 140, 30), DISTILLED: BRAND_RGB}  # each model's path, marker and speed
+HAZARD_RGB = (200, 30, 30)
 PENDING_CHARS = 300  # of the question being answered, echoed above the progress bar
 
 
@@ -81,8 +96,15 @@ class TabUi:
         self.last_export: str | None = None
         grid = next(iter(backend.models.models.values())).bev_grid
         self.scene_view = SceneView(
-            target, grid, on_box_click=lambda box, _client: self.show_box_details(box)
+            target,
+            grid,
+            on_box_click=lambda box, _client: self._guard(self.show_box_details)(box),
+            on_frustum_click=lambda camera, pixel: self._guard(self._frustum_clicked)(camera, pixel),
         )
+        self._probe_thread: threading.Thread | None = None
+        self._move_armed = False  # the next click on the ground moves the selected object there
+        self._tags: list[TagLink] = []
+        self._replay_thread: threading.Thread | None = None
         self._build()
         first = backend.scene_names()[0]
         with self._quietly():
@@ -129,7 +151,68 @@ class TabUi:
             self.show_frustums = gui.add_checkbox("Camera frustums", True)
 
         with gui.add_folder("Selected object"):
-            self.box_details = gui.add_markdown("_Click a box in the 3D view._")
+            self.box_details = gui.add_markdown(NO_BOX)
+            self.about_dropdown = gui.add_dropdown(
+                "About it", [q.format(tag="<c1,…>") for q in OBJECT_QUESTIONS],
+                hint="the DriveLM question Ask about it asks, with the object's c-tag",
+            )  # fmt: skip
+            self.ask_about_button = gui.add_button(
+                "Ask about it", icon=viser.Icon.MESSAGE_QUESTION, disabled=True
+            )
+            self.tag_dropdown = gui.add_dropdown(
+                "c-tags", [NO_TAGS], disabled=True, hint="select to highlight"
+            )
+
+        with gui.add_folder("Counterfactual"):
+            unavailable = self.session.probe_unavailable()
+            self.probe_info = gui.add_markdown(
+                escape_markdown(unavailable) if unavailable else "_Ask, click a box, then edit the world._"
+            )
+            self.remove_button = gui.add_button("Remove object", icon=viser.Icon.TRASH, disabled=True)
+            self.move_metres = gui.add_number("Metres along lane", 5.0, min=-30.0, max=30.0, step=0.5)
+            self.move_lane_button = gui.add_button(
+                "Move along lane", icon=viser.Icon.ARROW_RIGHT, disabled=True
+            )
+            self.move_point_button = gui.add_button(
+                "Move to clicked point", icon=viser.Icon.POINTER, disabled=True,
+                hint="then click the ground in the 3D view",
+            )  # fmt: skip
+            self.restore_button = gui.add_button("Restore", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
+            self.probe_progress = gui.add_markdown("", visible=False)
+            self.probe_answers = gui.add_markdown("")
+            self.probe_maps = gui.add_image(np.full((2, 2, 3), 255, np.uint8), format="png", visible=False)
+            self.probe_cameras = gui.add_image(np.zeros((2, 3, 3), np.uint8), format="jpeg", visible=False)
+
+        with gui.add_folder("Closed-loop replay", expand_by_default=False):
+            unavailable = self.session.replay_unavailable()
+            self.replay_info = gui.add_markdown(
+                escape_markdown(unavailable)
+                if unavailable
+                else "_Both planners drive a NeuroNCAP-style scenario._"
+            )
+            self.scenario_dropdown = gui.add_dropdown("Scenario", list(SCENARIO_KINDS))
+            first_kind = SCENARIO_KINDS[self.scenario_dropdown.value]
+            self.variant_number = gui.add_number("Variant", 0, min=0, max=first_kind.variants - 1, step=1)
+            self.seed_number = gui.add_number("Seed", 0, min=0, max=999, step=1, hint="the jitter seed")
+            self.run_scenario_button = gui.add_button(
+                "Run scenario", icon=viser.Icon.PLAYER_PLAY, disabled=unavailable is not None
+            )
+            self.cancel_button = gui.add_button("Cancel", icon=viser.Icon.PLAYER_STOP, disabled=True)
+            self.replay_progress = gui.add_markdown("", visible=False)
+            self.replay_time = gui.add_slider(
+                "Replay time", min=0.0, max=VIEWER_CONFIG.duration_s, step=0.1, initial_value=0.0,
+                disabled=True, hint="where each ego (its colour) and the hazard (red) are at that time",
+            )  # fmt: skip
+            self.replay_result = gui.add_markdown("")
+            names = list(self.backend.models.models)
+            self.speed_plot = gui.add_uplot(
+                data=(np.zeros(2), *[np.zeros(2) for _ in names]),
+                series=(
+                    uplot.Series(label="time (s)"),
+                    *[uplot.Series(label=f"{n} (m/s)", stroke=_hex(REPLAY_RGB[n]), width=2) for n in names],
+                ),
+                title="ego speed over time", aspect=1.6, visible=False,
+            )  # fmt: skip
 
         self.export_button = gui.add_button("Export report", icon=viser.Icon.FILE_EXPORT)
 
@@ -146,7 +229,7 @@ class TabUi:
         self.where_panel = gui.add_panel()
         with self.where_panel.add_tab("Where it looked", viser.Icon.EYE):
             self.token_dropdown = gui.add_dropdown("Answer token", [WHOLE_ANSWER], disabled=True)
-            self.method_dropdown = gui.add_dropdown("Method", [m.value for m in Method])
+            self.method_dropdown = gui.add_dropdown("Method", [m.value for m in MapMethod])
             n = self.backend.num_layers
             self.layer_slider = gui.add_multi_slider(
                 "Layers", min=0, max=max(1, n - 1), step=1, initial_value=(0, max(1, n - 1)), disabled=n < 2,
@@ -192,6 +275,19 @@ class TabUi:
             g(lambda _: self.scene_view.set_cameras_visible(self.show_frustums.value))
         )
         self.export_button.on_click(g(lambda _: self._export()))
+        self.ask_about_button.on_click(g(lambda _: self._start_ask_about()))
+        self.tag_dropdown.on_update(g(lambda _: self._quiet or self._select_tag(self.tag_dropdown.value)))
+        self.remove_button.on_click(g(lambda _: self._start_probe("remove")))
+        self.move_lane_button.on_click(g(lambda _: self._start_probe("lane")))
+        self.move_point_button.on_click(g(lambda _: self._arm_move()))
+        self.restore_button.on_click(g(lambda _: self._restore()))
+        self.target.scene.on_click()(g(self._scene_clicked))
+        self.scenario_dropdown.on_update(
+            g(lambda _: self._quiet or self._pick_scenario(self.scenario_dropdown.value))
+        )
+        self.run_scenario_button.on_click(g(lambda _: self._start_scenario()))
+        self.cancel_button.on_click(g(lambda _: self.session.cancel_scenario()))
+        self.replay_time.on_update(g(lambda _: self._quiet or self._show_replay_time(self.replay_time.value)))
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -282,7 +378,14 @@ class TabUi:
             )
             self.drivelm_dropdown.disabled = not questions
             self.drivelm_dropdown.value = self.drivelm_dropdown.options[0]
+        # Per-frame selections start afresh: an object or answer token of another frame is not this one's
+        # (the Session keys both by sample; the widgets must say so too).
+        if self.session.selected_box is None:
+            self.box_details.content = NO_BOX
+        self._set_token_options(self.session.answer_tokens())
         self._refresh_pictures(view)
+        self._refresh_tags()
+        self._probe_buttons()
         # Back on a sample asked about before: its maps again (this is the refresh thread already).
         self._refresh_where(compute=self.session.has_heatmap())
         if not self._playing.is_set():  # encode ahead while the user reads, not while playing
@@ -332,10 +435,238 @@ class TabUi:
         self.scene_view.set_heatmap_visible(show_heatmap)
         self.scene_view.set_lidar_visible(bool(self.show_lidar.value))
         self.scene_view.set_cameras_visible(bool(self.show_frustums.value))
+        self.scene_view.set_highlight(self.session.selected_box)
 
     def show_box_details(self, box: Box3D) -> None:
-        """A clicked box: class, attributes, distance, speed."""
+        """A clicked box: class, attributes, distance, speed; it becomes the probes' object."""
+        self.session.select_box(box.token)
         self.box_details.content = describe_box(box)
+        self._probe_buttons()
+        self._in_background(self._refresh_pictures)
+
+    # -- probes ---------------------------------------------------------------------------------
+
+    def _probe_buttons(self) -> None:
+        """Enable what applies: a selected box, a question to re-ask, a world to re-render."""
+        selected = self.session.selected_box is not None
+        busy = self._probe_thread is not None and self._probe_thread.is_alive()
+        can_edit = selected and not busy and self.session.probe_unavailable() is None
+        self.ask_about_button.disabled = not selected
+        self.remove_button.disabled = self.move_lane_button.disabled = not can_edit
+        self.move_point_button.disabled = not can_edit
+        self.restore_button.disabled = self.session.counterfactual_view is None
+
+    def _frustum_clicked(self, camera: str, pixel: tuple[float, float] | None) -> None:
+        if pixel is None:
+            self._say("that click is not on the camera's image")
+            return
+        box = self.session.box_at_pixel(camera, *pixel)
+        if box is None:
+            self._say(f"no object at pixel ({pixel[0]:.0f}, {pixel[1]:.0f}) of {camera}")
+            return
+        self.show_box_details(box)
+
+    def _start_ask_about(self) -> None:
+        if self._ask_thread is not None and self._ask_thread.is_alive():
+            self._say("still answering your previous question")
+            return
+        template = next(
+            i for i, q in enumerate(OBJECT_QUESTIONS) if q.format(tag="<c1,…>") == self.about_dropdown.value
+        )
+        self._say("")
+        self.ask_button.disabled = self.ask_about_button.disabled = True
+        self.progress.visible = self.progress_text.visible = True
+        self._pending = ""
+        self.progress_text.content = "_queued…_"
+
+        def job() -> None:
+            try:
+                result = self.session.ask_about(template=template, progress=self._progress)
+            finally:
+                self.ask_button.disabled = False
+                self.progress.visible = self.progress_text.visible = False
+                self._probe_buttons()
+            self._answered(result)
+
+        self._ask_thread = threading.Thread(target=self._guard(job), name="bevlm-ask-about", daemon=True)
+        self._ask_thread.start()
+
+    def _select_tag(self, option: str) -> None:
+        if option == NO_TAGS:
+            return
+        link = self._tags[int(option.split(".", 1)[0]) - 1]
+        if link.box_token is None:
+            self._say(f"{link.tag} names no box of this key frame")
+            return
+        box = self.session.select_box(link.box_token)
+        assert box is not None
+        self.box_details.content = describe_box(box)
+        self._probe_buttons()
+        self._in_background(self._refresh_pictures)
+
+    def _refresh_tags(self) -> None:
+        self._tags = self.session.ctags()
+        with self._quietly():
+            self.tag_dropdown.options = (
+                [_tag_option(i, link) for i, link in enumerate(self._tags)] if self._tags else [NO_TAGS]
+            )
+            self.tag_dropdown.disabled = not self._tags
+            selected = self.session.selected_box
+            lit = [
+                _tag_option(i, link)
+                for i, link in enumerate(self._tags)
+                if selected is not None and link.box_token == selected.token
+            ]
+            self.tag_dropdown.value = lit[0] if lit else self.tag_dropdown.options[0]
+
+    def _arm_move(self) -> None:
+        self._move_armed = True
+        self.probe_info.content = "_Click the ground in the 3D view where the object should stand._"
+
+    def _scene_clicked(self, event: viser.SceneClickEvent) -> None:
+        if not self._move_armed:
+            return
+        self._move_armed = False
+        origin, direction = np.asarray(event.ray_origin), np.asarray(event.ray_direction)
+        if direction[2] >= -1e-9:
+            self._say("that click does not reach the ground; click below the horizon")
+            return
+        t = -origin[2] / direction[2]
+        ground = origin + t * direction  # the scene frame is the ego frame: z = 0 is the ground
+        self._start_probe("point", (float(ground[0]), float(ground[1])))
+
+    def _start_probe(self, kind: str, point: tuple[float, float] | None = None) -> None:
+        if self._probe_thread is not None and self._probe_thread.is_alive():
+            self._say("the counterfactual is still running")
+            return
+        box = self.session.selected_box
+        if box is None:
+            self._say("click a box in the 3D view first")
+            return
+        if kind == "remove":
+            edit = RemoveObject(box.token)
+        elif kind == "lane":
+            edit = MoveAlongLane(box.token, float(self.move_metres.value))
+        else:
+            assert point is not None
+            edit = MoveTo(box.token, point)
+        self._say("")
+        self.probe_progress.visible = True
+        self.probe_progress.content = "_re-rendering the six cameras…_"
+        self._probe_thread = threading.Thread(
+            target=self._guard(self._run_probe), args=(edit,), name="bevlm-probe", daemon=True
+        )
+        self._probe_thread.start()
+        self._probe_buttons()
+
+    def _run_probe(self, edit) -> None:
+        def progress(text: str) -> None:
+            self.probe_progress.content = f"_{escape_markdown(text)}_"
+
+        try:
+            view = self.session.counterfactual(edit, progress=progress)
+        finally:
+            self.probe_progress.visible = False
+            self._probe_thread = None
+            self._probe_buttons()
+        self._show_probe(view)
+
+    def _show_probe(self, view: CounterfactualView) -> None:
+        self.probe_answers.content = _probe_markdown(view)
+        self.probe_maps.image = _probe_card(view)
+        self.probe_maps.visible = True
+        self.probe_cameras.image = camera_mosaic(overlay_boxes(view.sample, view.images))
+        self.probe_cameras.label = "cameras after the edit"
+        self.probe_cameras.visible = True
+        self.restore_button.disabled = False
+        self.scene_view.show_sample(view.sample, images=overlay_boxes(view.sample, view.images))
+        self.scene_view.set_highlight(
+            next((b for b in view.sample.boxes if b.token == view.edit.box_token), None)
+        )
+
+    def _restore(self) -> None:
+        self.session.restore()
+        self.probe_answers.content = "_Restored: the recorded key frame._"
+        self.probe_maps.visible = self.probe_cameras.visible = False
+        self._probe_buttons()
+        self._in_background(self._refresh_pictures)
+
+    # -- closed-loop replay ---------------------------------------------------------------------
+
+    def _pick_scenario(self, kind: str) -> None:
+        variants = SCENARIO_KINDS[kind].variants
+        self.variant_number.max = variants - 1
+        if self.variant_number.value > variants - 1:
+            self.variant_number.value = variants - 1
+
+    def _start_scenario(self) -> None:
+        if self._replay_thread is not None and self._replay_thread.is_alive():
+            self._say("this tab is already running a scenario; wait for it or press Cancel")
+            return
+        args = (self.scenario_dropdown.value, int(self.variant_number.value), int(self.seed_number.value))
+        self._say("")
+        self.replay_progress.content = "_building the scenario…_"
+        self.replay_progress.visible = True
+        self.cancel_button.disabled = False
+        self._replay_thread = threading.Thread(
+            target=self._guard(self._run_scenario), args=args, name="bevlm-replay", daemon=True
+        )
+        self._replay_thread.start()
+
+    def _run_scenario(self, kind: str, variant: int, seed: int) -> None:
+        def progress(text: str) -> None:
+            self.replay_progress.content = f"_{escape_markdown(text)}_"
+
+        try:
+            replay = self.session.run_scenario(kind, variant, seed, progress)
+        finally:
+            self.replay_progress.visible = False
+            self.cancel_button.disabled = True
+        if replay is None:
+            self.replay_result.content = "_Cancelled: nothing is shown for that run._"
+            return
+        self._show_replay(replay)
+
+    def _show_replay(self, replay: ScenarioReplay) -> None:
+        longest = max(replay.runs.values(), key=lambda r: len(r.times_s))
+        paths = [
+            (xy_global_to_start_ego(replay, r.ego_xy_global, 0.1), REPLAY_RGB[n])
+            for n, r in replay.runs.items()
+        ]
+        paths.append((xy_global_to_start_ego(replay, longest.hazard_xy_global, 0.1), HAZARD_RGB))
+        impacts = [
+            (xy_global_to_start_ego(replay, r.impact_xy_global, 0.6)[0], REPLAY_RGB[n])
+            for n, r in replay.runs.items()
+            if r.impact_xy_global is not None
+        ]
+        self.scene_view.set_replay(paths, impacts)
+        times_s, speeds_mps = speed_series(replay)
+        self.speed_plot.data = (times_s, *speeds_mps.values())
+        self.speed_plot.visible = True
+        end_s = float(max(r.times_s[-1] for r in replay.runs.values()))
+        with self._quietly():
+            self.replay_time.max = replay.duration_s
+            self.replay_time.value = end_s
+            self.replay_time.disabled = False
+        self._show_replay_time(end_s)
+        # The scores last: once they show, the paths, wireframes and time slider are all in place.
+        self.replay_result.content = _replay_markdown(replay)
+
+    def _show_replay_time(self, t_s: float) -> None:
+        replay = self.session.scenario_replay
+        if replay is None:
+            return
+        self.scene_view.set_replay_boxes(
+            [
+                (
+                    b.center_start_ego,
+                    b.size_lwh,
+                    b.yaw_start_ego,
+                    HAZARD_RGB if b.label == HAZARD else REPLAY_RGB[b.label],
+                )
+                for b in boxes_at(replay, t_s)
+            ]
+        )
 
     # -- chat -----------------------------------------------------------------------------------
 
@@ -374,25 +705,35 @@ class TabUi:
         finally:
             self.ask_button.disabled = False
             self.progress.visible = self.progress_text.visible = False
+        # Cleared for the next question only if it still holds the one just answered: what the user
+        # typed while the answer was pending stays.
+        if result.status is TurnStatus.OK and str(self.question.value) == text:
+            self.question.value = ""
+        self._answered(result)
+
+    def _answered(self, result: TurnResult) -> None:
+        """The chat, timing and maps after a question (typed or Ask about it)."""
         self.conversation.content = self.session.conversation_markdown(newest_first=True)
         if result.status is not TurnStatus.OK:
             self._say(result.message)
             return
-        self.question.value = ""
         self.ask_info.content = _timing_markdown(result)
         self._in_background(lambda: self._after_answer(result))
 
     def _progress(self, text: str) -> None:
         self.progress_text.content = f"{self._pending}_{escape_markdown(text)}_"
 
-    def _after_answer(self, result: TurnResult) -> None:
-        tokens = self.session.answer_tokens()
+    def _set_token_options(self, tokens: list[str]) -> None:
         with self._quietly():
             self.token_dropdown.options = [WHOLE_ANSWER] + [_token_option(i, t) for i, t in enumerate(tokens)]
             self.token_dropdown.value = WHOLE_ANSWER
             self.token_dropdown.disabled = not tokens
+
+    def _after_answer(self, result: TurnResult) -> None:
+        self._set_token_options(self.session.answer_tokens())
         self._refresh_where(compute=True)
         self._refresh_pictures()
+        self._refresh_tags()
 
     # -- where it looked ------------------------------------------------------------------------
 
@@ -402,7 +743,7 @@ class TabUi:
 
     def _set_method(self, value: str) -> None:
         self.session.set_method(value)
-        self.layer_slider.disabled = value != Method.MEAN.value or self.backend.num_layers < 2
+        self.layer_slider.disabled = value != MapMethod.MEAN.value or self.backend.num_layers < 2
         self._recompute()
 
     def _set_layers(self, value: tuple[int, ...]) -> None:
@@ -482,24 +823,117 @@ def attach(server: viser.ViserServer, backend: Backend) -> dict[int, TabUi]:
     server.initial_camera.position = (-22.0, 0.0, 18.0)  # behind and above the ego car
     server.initial_camera.look_at = (12.0, 0.0, 0.0)
 
+    def drop(client_id: int) -> None:
+        tab = tabs.pop(client_id, None)  # atomic: of two callers, one gets the tab
+        if tab is not None:
+            tab.close()
+
     @server.on_client_connect
     def _connect(client: viser.ClientHandle) -> None:
         try:
             tabs[client.client_id] = TabUi(client, backend)
         except Exception:
             log.exception("could not build the viewer for client %s", client.client_id)
+            return
+        # viser runs the two callbacks on its thread pool: a client that left while its tab was built
+        # had its disconnect callback find nothing. viser forgets a client before that callback runs,
+        # so one missing here now has no disconnect coming.
+        if client.client_id not in server.get_clients():
+            drop(client.client_id)
 
     @server.on_client_disconnect
     def _disconnect(client: viser.ClientHandle) -> None:
-        tab = tabs.pop(client.client_id, None)
-        if tab is not None:
-            tab.close()
+        drop(client.client_id)
 
     return tabs
 
 
 # ---------------------------------------------------------------------------------------------
 # Small renderers
+
+
+NO_TAGS = "— no c-tags in the last turn —"
+
+
+def _tag_option(i: int, link: TagLink) -> str:
+    box = "" if link.box_token is not None else " (no box)"
+    return f"{i + 1}. {link.tag} · {link.source}{box}"
+
+
+def overlay_boxes(sample: Sample, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return overlay_sample(sample, images, show_boxes=True)
+
+
+def _hex(rgb: tuple[int, int, int]) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+def _replay_markdown(replay: ScenarioReplay) -> str:
+    """Each model's NeuroNCAP score, impact speed and impact point (start-ego frame: x ahead, y left)."""
+    rows = [
+        f"**{escape_markdown(replay.key.label)}**: {escape_markdown(replay.description)}",
+        "",
+        f"No action would hit it at {replay.reference_impact_s:.1f} s at "
+        f"{next(iter(replay.runs.values())).reference_speed_mps:.1f} m/s (the score's reference). "
+        "Paths start at the car; the hazard's is red.",
+        "",
+        "| model | NeuroNCAP | impact speed | impact point | run |",
+        "|---|---|---|---|---|",
+    ]
+    for name, run in replay.runs.items():
+        if run.impact_xy_global is None or run.impact_s is None or run.impact_speed_mps is None:
+            impact, point = f"none in {replay.duration_s:g} s", "—"
+        else:
+            x, y, _ = xy_global_to_start_ego(replay, run.impact_xy_global)[0]
+            impact, point = f"{run.impact_speed_mps:.1f} m/s at {run.impact_s:.1f} s", f"({x:.1f}, {y:.1f}) m"
+        rows.append(
+            f"| {escape_markdown(name)} | {run.score:.2f} / 5 | {impact} | {point} | {_secs(run.seconds)} |"
+        )
+    return "\n".join(rows)
+
+
+def _probe_markdown(view: CounterfactualView) -> str:
+    lines = [
+        f"**Edit:** {escape_markdown(view.description)}  ",
+        f"**Q:** {escape_markdown(view.question)}  ",
+    ]
+    for a in view.answers:
+        lines.append(
+            f"**{escape_markdown(a.model_name)}** before: {escape_markdown(a.before)} → "
+            f"after: {escape_markdown(a.after)}  "
+        )
+    lines.append(
+        f"_re-rendered in {_secs(view.render_s)}, re-encoded and re-asked in {_secs(view.answer_s)}_"
+    )
+    return "\n".join(lines)
+
+
+def _probe_card(view: CounterfactualView) -> np.ndarray:
+    """Per model: before | after on one shared scale, after − before on one symmetric scale."""
+    rows = []
+    for a in view.answers:
+        before = render_bev_image(a.before_map, view.scale, TURBO, view.grid, view.original_boxes)
+        after = render_bev_image(a.after_map, view.scale, TURBO, view.grid, view.sample.boxes)
+        diff = render_bev_image(a.difference, view.diff_scale, DIVERGING, view.grid, view.sample.boxes)
+        rows.append(
+            _stack(
+                [
+                    _captioned(before, f"{a.model_name} before"),
+                    _captioned(after, "after"),
+                    _captioned(diff, "after - before"),
+                ],
+                axis=1,
+            )
+        )
+    w = rows[0].shape[1] // 3
+    bars = _stack(
+        [
+            _colorbar(TURBO, view.scale, "attention", w),
+            _colorbar(DIVERGING, view.diff_scale, "difference", w),
+        ],
+        axis=1,
+    )
+    return _stack([*rows, bars], axis=0)
 
 
 def _sample_markdown(view: SampleView) -> str:

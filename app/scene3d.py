@@ -19,7 +19,16 @@ import viser
 from app.chat import escape_markdown
 from app.heatmap import TURBO
 from app.overlays import box_color
-from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH, BevGrid, matrix_to_quat, yaw_to_quat
+from app.probes import frustum_click_pixel, pick_box
+from model.data.geometry import (
+    BOX_EDGES,
+    EGO_CENTER_X,
+    EGO_SIZE_LWH,
+    BevGrid,
+    box_corners,
+    matrix_to_quat,
+    yaw_to_quat,
+)
 from model.data.sample import Box3D, CameraView, Sample
 
 # Viser's image plane: pixel (u, v) of a W x H image drawn with (render_width, render_height) sits at
@@ -54,41 +63,6 @@ def heatmap_pose(grid: BevGrid, height: float = HEATMAP_HEIGHT_M) -> ImagePose:
     )
 
 
-def pick_box(boxes: Sequence[Box3D], ray_origin: np.ndarray, ray_dir: np.ndarray) -> int | None:
-    """Index of the nearest box the ray (ego frame) hits, or None. A ray starting inside a box hits it."""
-    if not boxes:
-        return None
-    origin = np.asarray(ray_origin, dtype=np.float64)
-    direction = np.asarray(ray_dir, dtype=np.float64)
-    norm = np.linalg.norm(direction)
-    if norm < 1e-12:
-        return None
-    direction = direction / norm
-    centers = np.stack([b.center_ego for b in boxes]).astype(np.float64)  # (N, 3)
-    half = np.stack([b.size_lwh for b in boxes]).astype(np.float64) / 2  # (N, 3)
-    yaws = np.array([b.yaw_ego for b in boxes])  # (N,)
-    c, s = np.cos(yaws), np.sin(yaws)
-    # The ray in each box's frame (rotate by −yaw about z around the centre): slab test on an AABB.
-    rel = origin - centers  # (N, 3)
-    o_box = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], axis=1)
-    d_box = np.stack([c * direction[0] + s * direction[1], -s * direction[0] + c * direction[1]], axis=1)
-    d_box = np.concatenate([d_box, np.full((len(boxes), 1), direction[2])], axis=1)  # (N, 3)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d_box
-        t1, t2 = (-half - o_box) * inv, (half - o_box) * inv  # (N, 3)
-    # A ray parallel to a slab hits it only when its origin lies between the slab's planes.
-    parallel = np.abs(d_box) < 1e-12
-    inside_slab = np.abs(o_box) <= half
-    t_lo = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
-    t_hi = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
-    t_enter, t_exit = t_lo.max(axis=1), t_hi.min(axis=1)  # (N,)
-    hit = (t_enter <= t_exit) & (t_exit >= 0)
-    if not hit.any():
-        return None
-    t_hit = np.where(hit, np.maximum(t_enter, 0.0), np.inf)
-    return int(np.argmin(t_hit))
-
-
 def describe_box(box: Box3D) -> str:
     """Markdown for the info panel: class, category, attributes, distance, speed, size (all escaped)."""
     cls = box.detection_class or "other"
@@ -111,6 +85,10 @@ def describe_box(box: Box3D) -> str:
 
 
 BoxClickCallback = Callable[[Box3D, "viser.ClientHandle | None"], None]
+# (camera name, pixel at the dataset's image size or None when the click missed the image)
+FrustumClickCallback = Callable[[str, "tuple[float, float] | None"], None]
+FRUSTUM_SCALE = 1.2
+HIGHLIGHT_RGB = (255, 230, 0)
 
 
 class SceneView:
@@ -126,6 +104,7 @@ class SceneView:
         grid: BevGrid,
         *,
         on_box_click: BoxClickCallback | None = None,
+        on_frustum_click: FrustumClickCallback | None = None,
         frustum_image_width: int = 320,
         root: str = "/bevlm",
     ) -> None:
@@ -134,6 +113,8 @@ class SceneView:
         self._grid = grid
         self._root = root.rstrip("/")
         self._on_box_click = on_box_click
+        self._on_frustum_click = on_frustum_click
+        self._cameras: dict[str, CameraView] = {}  # the shown sample's, for frustum-click pixels
         self._frustum_image_width = frustum_image_width
         self._boxes: tuple[Box3D, ...] = ()
         self._has_heatmap = False
@@ -194,6 +175,23 @@ class SceneView:
             f"{self._root}/lidar", np.zeros((1, 3)), (0, 0, 0), point_size=0.06, visible=False
         )
         self.frustums: dict[str, viser.CameraFrustumHandle] = {}
+        # The selected box's wireframe (its 12 edges), drawn over the translucent boxes.
+        self.highlight = scene.add_line_segments(
+            f"{self._root}/highlight", np.zeros((1, 2, 3)), HIGHLIGHT_RGB, thickness=4.0, visible=False
+        )
+        # A closed-loop replay, in the frame of the ego at the scenario's start: every path as line
+        # segments of its own colour (one node) and the impact points as large round markers.
+        self.replay_paths = scene.add_line_segments(
+            f"{self._root}/replay/paths", np.zeros((1, 2, 3)), (0, 0, 0), thickness=0.25, visible=False
+        )
+        self.replay_boxes = scene.add_line_segments(
+            f"{self._root}/replay/poses", np.zeros((1, 2, 3)), (0, 0, 0), thickness=3.0,
+            thickness_units="screen", visible=False,
+        )  # fmt: skip
+        self.replay_impacts = scene.add_point_cloud(
+            f"{self._root}/replay/impacts", np.zeros((1, 3)), (0, 0, 0), point_size=1.2,
+            point_shape="circle", visible=False,
+        )  # fmt: skip
 
     # -- state -----------------------------------------------------------------------------
 
@@ -218,6 +216,55 @@ class SceneView:
             self._set_cameras(sample, images)
             self._set_lidar(lidar_ego)
             self.set_heatmap(heatmap_rgba)
+
+    def set_highlight(self, box: Box3D | None) -> None:
+        """Outline ``box`` (the selected object) in yellow, or hide the outline."""
+        if box is None:
+            self.highlight.visible = False
+            return
+        corners = box_corners(box.center_ego, box.size_lwh, box.yaw_ego)  # (8, 3)
+        self.highlight.points = corners[np.array(BOX_EDGES)].astype(np.float32)  # (12, 2, 3)
+        self.highlight.visible = True
+
+    def set_replay(
+        self,
+        paths_start_ego: Sequence[tuple[np.ndarray, tuple[int, int, int]]],
+        impacts_start_ego: Sequence[tuple[np.ndarray, tuple[int, int, int]]],
+    ) -> None:
+        """Draw each (N, 3) path of a replay in its colour and each (3,) impact point as a marker (in
+        the start-ego frame); empty sequences hide them."""
+        segments = [
+            (np.stack([points[:-1], points[1:]], axis=1), rgb)
+            for points, rgb in paths_start_ego
+            if len(points) > 1
+        ]
+        with self._target.atomic():
+            if segments:
+                self.replay_paths.points = np.concatenate([seg for seg, _ in segments]).astype(np.float32)
+                self.replay_paths.colors = np.concatenate(
+                    [np.broadcast_to(np.array(rgb, np.uint8), seg.shape) for seg, rgb in segments]
+                )
+            self.replay_paths.visible = bool(segments)
+            if impacts_start_ego:
+                self.replay_impacts.points = np.stack([p for p, _ in impacts_start_ego]).astype(np.float32)
+                self.replay_impacts.colors = np.array([rgb for _, rgb in impacts_start_ego], np.uint8)
+            self.replay_impacts.visible = bool(impacts_start_ego)
+
+    def set_replay_boxes(
+        self, boxes: Sequence[tuple[np.ndarray, tuple[float, float, float], float, tuple[int, int, int]]]
+    ) -> None:
+        """Wireframes of (centre (3,), size_lwh, yaw, rgb) boxes in the start-ego frame: where each ego
+        and the hazard are at the replay time; empty hides them."""
+        if boxes:
+            edges = [box_corners(center, size, yaw)[np.array(BOX_EDGES)] for center, size, yaw, _ in boxes]
+            self.replay_boxes.points = np.concatenate(edges).astype(np.float32)  # (12 B, 2, 3)
+            self.replay_boxes.colors = np.concatenate(
+                [
+                    np.broadcast_to(np.array(rgb, np.uint8), e.shape)
+                    for e, (*_, rgb) in zip(edges, boxes, strict=True)
+                ]
+            )
+        self.replay_boxes.visible = bool(boxes)
 
     def set_heatmap(self, heatmap_rgba: np.ndarray | None) -> None:
         """Put an (h, w, 4) uint8 RGBA BEV texture (``heatmap.bev_to_rgba``) on the ground, or hide it."""
@@ -267,6 +314,7 @@ class SceneView:
         self.boxes.visible = self.headings.visible = self._show_boxes and bool(self._boxes)
 
     def _set_cameras(self, sample: Sample, images: Mapping[str, np.ndarray] | None) -> None:
+        self._cameras = dict(sample.cameras)
         for name, frustum in self.frustums.items():
             if name not in sample.cameras:
                 frustum.visible = False
@@ -282,13 +330,16 @@ class SceneView:
                     f"{self._root}/cameras/{camera.name}",
                     fov=fov,
                     aspect=aspect,
-                    scale=1.2,
+                    scale=FRUSTUM_SCALE,
                     image=thumb,
                     format="jpeg",
                     jpeg_quality=80,
                     wxyz=wxyz,
                     position=position,
                     visible=self._show_cameras,
+                )
+                self.frustums[camera.name].on_click(
+                    lambda event, name=camera.name: self._handle_frustum_click(name, event)
                 )
             else:
                 frustum.fov, frustum.aspect = fov, aspect
@@ -322,6 +373,22 @@ class SceneView:
         box = self.box_of_click(event.instance_index, event.ray_origin, event.ray_direction)
         if box is not None and self._on_box_click is not None:
             self._on_box_click(box, event.client)
+
+    def _handle_frustum_click(self, name: str, event: viser.SceneNodePointerEvent) -> None:
+        if self._on_frustum_click is not None:
+            self._on_frustum_click(name, self.frustum_pixel(name, event.ray_origin, event.ray_direction))
+
+    def frustum_pixel(
+        self, name: str, ray_origin: Sequence[float], ray_direction: Sequence[float]
+    ) -> tuple[float, float] | None:
+        """Where a click ray meets camera ``name``'s frustum image, in its pixels at dataset size."""
+        camera = self._cameras.get(name)
+        if camera is None:
+            return None
+        fov = _vertical_fov(camera)
+        return frustum_click_pixel(
+            camera, fov, FRUSTUM_SCALE, np.asarray(ray_origin), np.asarray(ray_direction)
+        )
 
     def box_of_click(
         self, instance_index: int | None, ray_origin: Sequence[float], ray_direction: Sequence[float]

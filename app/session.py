@@ -17,12 +17,14 @@ import dataclasses
 import enum
 import logging
 import re
+import tempfile
 import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -33,18 +35,46 @@ from app.config import DatasetPaths
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, difference_map, shared_scale, symmetric_scale
 from app.models import BASELINE, DISTILLED, ModelSet, check_viewable
 from app.overlays import camera_mosaic, overlay_sample
-from app.qa import Method, Progress, QaAnswer, QaBusy, QaService
+from app.probes import (
+    CounterfactualView,
+    Edit,
+    GeneratedWorld,
+    ProbeAnswer,
+    ProbeError,
+    TagLink,
+    apply_edit,
+    box_tag,
+    ctag_problem,
+    draw_highlight,
+    draw_tags,
+    link_tags,
+    object_question,
+    pick_box,
+    pixel_ray_ego,
+    render_edited,
+)
+from app.qa import Progress, QaAnswer, QaBusy, QaLimits, QaRefused, QaService
+from app.replay import (
+    VIEWER_CONFIG,
+    ReplayCancelled,
+    ReplayError,
+    ScenarioKey,
+    ScenarioReplay,
+    ScenarioReplayer,
+)
 from app.report import ModelAnswer, ReportEntry, build_report
 from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
 from model.data.geometry import BevGrid
 from model.data.nuscenes import NuScenes, SceneInfo
 from model.data.sample import Box3D, DataError, Sample
-from model.lm.attribution import AttributionMap
+from model.drive.closed_loop import ClosedLoopConfig
+from model.lm.attribution import AttributionMap, MapMethod
 
 log = logging.getLogger(__name__)
 
 DISPLAY_WIDTH = 640  # camera images are shown (and cached) at this width; the mosaic is 3 wide
+MAX_EDITED_FRAMES = 8  # counterfactual key frames kept (their JPEGs live in a temporary folder)
 MAX_LIVE_TURNS = 8  # turns whose full attention tensors are kept for token / layer / method changes
 ANSWER_TIMEOUT_S = 900.0  # a generous bound: a first SmolLM2 question on a busy CPU takes seconds
 
@@ -137,7 +167,7 @@ class HeatmapView:
     """One model's where-it-looked map for the latest answer on the shown sample."""
 
     model_name: str
-    method: Method
+    method: MapMethod
     token: int | None  # None: the whole answer
     token_text: str | None
     layers: range  # the layers averaged (mean attention); all layers for rollout / relevancy
@@ -172,10 +202,10 @@ class DisplayMap:
 class _TurnRecord:
     result: TurnResult
     scene_name: str
-    whole_maps: dict[str, np.ndarray]  # model -> (h, w) mean attention of the whole answer (report)
+    whole_maps: dict[str, np.ndarray]  # model -> (rows, cols) BEV-grid mean attention of the whole answer
     turn_index: int  # its Turn in the Conversation (updated when a faithfulness score arrives)
     live: bool = True  # False once older than MAX_LIVE_TURNS: the attention tensors are dropped
-    maps: dict[tuple[str, Method, bool], AttributionMap] = field(default_factory=dict)
+    maps: dict[tuple[str, MapMethod, bool], AttributionMap] = field(default_factory=dict)
     faith: dict[tuple, float | None] = field(default_factory=dict)
 
 
@@ -243,6 +273,8 @@ class Backend:
         max_new_tokens: int = 32,
         image_cache_samples: int = 48,
         waiting_line: int = 16,
+        limits: QaLimits | None = None,
+        replay_config: ClosedLoopConfig = VIEWER_CONFIG,
     ) -> None:
         check_viewable(models)  # before the worker starts: ModelLoadError naming the checkpoint
         self.dataset = dataset
@@ -256,18 +288,26 @@ class Backend:
         if drivelm is not None:
             for scene in drivelm.scenes.values():
                 self.key_frames.update(scene.key_frames)
+        # -- counterfactual probe: edited key frames are samples too, served before the tables
+        self._lock = threading.Lock()
+        self.world: GeneratedWorld | str = GeneratedWorld.open(dataset)  # str: why there is no world
+        self._edited: OrderedDict[str, Sample] = OrderedDict()
+        self._edit_dir = tempfile.TemporaryDirectory(prefix="bevlm-counterfactual-")
+        self._edit_count = 0
+        # --
         self.qa = QaService(
             models,
-            dataset.sample,
+            self.sample,
             queue_size=queue_size,
             cache_entries=cache_entries,
             max_new_tokens=max_new_tokens,
             waiting_line=waiting_line,
             max_wait_s=ANSWER_TIMEOUT_S,
+            limits=limits,
         )
         self._images: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._image_cache_samples = image_cache_samples
-        self._lock = threading.Lock()
+        self.replay = ScenarioReplayer(models, replay_config)  # one scenario run at a time per server
 
     @classmethod
     def open(cls, paths: DatasetPaths, models: ModelSet, **kwargs) -> Backend:
@@ -299,8 +339,37 @@ class Backend:
                 self._samples_by_scene[scene.token] = tokens
         return tokens
 
+    def shown_map(self, qa: QaAnswer, token_map: torch.Tensor) -> np.ndarray:
+        """A token-grid map (h, w) of ``qa`` as the viewer shows it: on the BEV grid (rows, cols), each
+        cell sharing its token's value as its sample's BEV features did (``carry_back``). Faithfulness
+        keeps scoring the token-grid map: those are the cells the LLM read."""
+        downsampler = self.models.models[qa.model_name].model.downsampler
+        assert downsampler is not None  # check_viewable: the viewer shows BEV-token models only
+        return downsampler.carry_back(token_map, qa.cell_weights).numpy().astype(np.float32)
+
     def sample(self, token: str) -> Sample:
-        return self.dataset.sample(token)
+        with self._lock:
+            edited = self._edited.get(token)
+        return edited if edited is not None else self.dataset.sample(token)
+
+    def counterfactual_sample(self, sample: Sample, edit: Edit) -> tuple[Sample, str]:
+        """``sample`` edited and re-rendered, registered under a token of its own (the worker encodes
+        it like any key frame), and what was done. ProbeError before anything is rendered on bad input."""
+        if isinstance(self.world, str):
+            raise ProbeError(self.world)
+        frame = self.world.frame(sample)
+        edited = apply_edit(frame, sample, edit)
+        with self._lock:
+            self._edit_count += 1
+            token = f"{sample.token}~edit{self._edit_count}"
+        rendered = render_edited(edited, frame, sample, token, Path(self._edit_dir.name))
+        with self._lock:
+            self._edited[token] = rendered
+            while len(self._edited) > MAX_EDITED_FRAMES:
+                _, old = self._edited.popitem(last=False)
+                for camera in old.cameras.values():
+                    camera.image_path.unlink(missing_ok=True)
+        return rendered, edited.description
 
     def key_frame(self, sample_token: str) -> KeyFrame | None:
         return self.key_frames.get(sample_token)
@@ -331,6 +400,7 @@ class Backend:
 
     def close(self) -> None:
         self.qa.close()
+        self._edit_dir.cleanup()
 
 
 class Session:
@@ -341,7 +411,7 @@ class Session:
         self.conversation = Conversation()
         self.choice = ModelChoice.DISTILLED
         self.ground = GroundMap.DIFFERENCE
-        self.method = Method.MEAN
+        self.method = MapMethod.MEAN
         self.layers: tuple[int, int] = (0, backend.num_layers - 1)  # inclusive
         self.token: int | None = None
         self._scene: SceneInfo | None = None
@@ -350,6 +420,12 @@ class Session:
         self._records: list[_TurnRecord] = []
         self._asking = False
         self._lock = threading.RLock()
+        # -- probes: the selected box and the counterfactual, both of the sample they were made on
+        self._selected: tuple[str, str] | None = None  # (sample token, box token)
+        self._probe: tuple[str, CounterfactualView] | None = None  # (original sample token, view)
+        # -- closed-loop replay: the tab's last replay and the cancel of its run in progress
+        self._replay: ScenarioReplay | None = None
+        self._replay_cancel: threading.Event | None = None
 
     # -- navigation -----------------------------------------------------------------------------
 
@@ -420,8 +496,8 @@ class Session:
     def set_ground(self, ground: GroundMap | str) -> None:
         self.ground = _enum(GroundMap, ground, "ground map")
 
-    def set_method(self, method: Method | str) -> None:
-        self.method = _enum(Method, method, "attribution method")
+    def set_method(self, method: MapMethod | str) -> None:
+        self.method = _enum(MapMethod, method, "attribution method")
 
     def set_layers(self, first: int, last: int) -> None:
         """Layers first..last (inclusive, 0-based) for mean attention."""
@@ -491,12 +567,19 @@ class Session:
             return TurnResult(TurnStatus.INVALID, str(e), safe_text(str(question)[:200]), token)
         if not token:
             return TurnResult(TurnStatus.INVALID, "open a scene first", text, token)
+        problem = ctag_problem(text, self.backend.sample(token))  # a c-tag naming no camera / pixel
+        if problem is not None:
+            return TurnResult(TurnStatus.INVALID, problem, text, token)
         with self._lock:
             if self._asking:
                 return TurnResult(TurnStatus.BUSY, "still answering your previous question", text, token)
             self._asking = True
             names = self.choice.model_names
             scene_name = self._scene.name if self._scene else ""
+            # The turn says which frame it was about: after a frame change it must not read as the new one's.
+            where = (
+                f"{scene_name} · key frame {self._tokens.index(token) + 1}" if token in self._tokens else ""
+            )
         try:
             try:
                 # A chat question waits in line rather than answering busy at once (fair under load).
@@ -526,7 +609,9 @@ class Session:
             record = _TurnRecord(
                 result=result,
                 scene_name=scene_name,
-                whole_maps={a.model_name: a.qa.attention.whole.numpy().astype(np.float32) for a in answers},
+                whole_maps={
+                    a.model_name: self.backend.shown_map(a.qa, a.qa.attention.whole) for a in answers
+                },
                 turn_index=len(self.conversation.turns),
             )
             for a in answers:
@@ -541,6 +626,7 @@ class Session:
                 Turn(
                     question=text,
                     sample_token=token,
+                    where=where,
                     replies=tuple(
                         ModelReply(
                             a.model_name,
@@ -584,7 +670,7 @@ class Session:
     def heatmap(
         self,
         model_name: str | None = None,
-        method: Method | None = None,
+        method: MapMethod | None = None,
         token: int | None | str = "selected",
         layers: tuple[int, int] | None = None,
         with_faithfulness: bool = True,
@@ -609,7 +695,7 @@ class Session:
                 f"answer token {token} is outside this answer's {len(qa.answer.tokens)} tokens"
             )
         n_layers = self.backend.num_layers
-        layer_range = range(first, last + 1) if method is Method.MEAN else range(n_layers)
+        layer_range = range(first, last + 1) if method is MapMethod.MEAN else range(n_layers)
         amap = self._attribution(record, qa, method, token is not None, layer_range)
         if token is None:
             bev = amap.whole
@@ -627,8 +713,8 @@ class Session:
             token=token,
             token_text=qa.answer.tokens[token] if token is not None else None,
             layers=layer_range,
-            bev_map=bev.numpy().astype(np.float32),
-            grid=vm.token_grid,
+            bev_map=self.backend.shown_map(qa, bev),
+            grid=vm.bev_grid,
             faithfulness=faith,
             bev_share=share,
             boxes=tuple(self.backend.sample(record.result.sample_token).boxes),
@@ -664,14 +750,14 @@ class Session:
         return DisplayMap(single.bev_map, single.grid, ColorScale(0.0, 1.0), TURBO, single.model_name)
 
     def _attribution(
-        self, record: _TurnRecord, qa: QaAnswer, method: Method, per_token: bool, layers: range
+        self, record: _TurnRecord, qa: QaAnswer, method: MapMethod, per_token: bool, layers: range
     ) -> AttributionMap:
-        if method is Method.MEAN:
+        if method is MapMethod.MEAN:
             if layers == range(self.backend.num_layers):
                 return qa.attention
             return QaService.mean_map(qa, layers)
         # Rollout always gives per-token maps; relevancy needs one backward pass per token for them.
-        key = (qa.model_name, method, per_token and method is Method.RELEVANCY)
+        key = (qa.model_name, method, per_token and method is MapMethod.RELEVANCY)
         hit = record.maps.get(key)
         if hit is None:
             hit = _wait(lambda: self.backend.qa.attribute(qa, method, per_token=key[2]))
@@ -682,7 +768,7 @@ class Session:
         self,
         record: _TurnRecord,
         qa: QaAnswer,
-        method: Method,
+        method: MapMethod,
         token: int | None,
         layers: range,
         bev: torch.Tensor,
@@ -700,7 +786,7 @@ class Session:
 
     def _default_faith_key(self, model_name: str) -> tuple:
         """The key of the whole-answer mean-attention map over all layers: the chat's score."""
-        return (model_name, Method.MEAN, None, 0, self.backend.num_layers)
+        return (model_name, MapMethod.MEAN, None, 0, self.backend.num_layers)
 
     def _set_reply_faithfulness(self, record: _TurnRecord, model_name: str, score: float) -> None:
         turn = self.conversation.turns[record.turn_index]
@@ -716,7 +802,7 @@ class Session:
         """The six display images with the boxes and the display map drawn on."""
         view = self.view()
         shown = self.display_map() if show_heatmap else None
-        return overlay_sample(
+        images = overlay_sample(
             view.sample,
             view.images,
             show_boxes=show_boxes,
@@ -725,6 +811,7 @@ class Session:
             scale=None if shown is None else shown.scale,
             cmap=TURBO if shown is None else shown.cmap,
         )
+        return self._probe_overlays(view.sample, images)
 
     def camera_mosaic(self, show_boxes: bool = True, show_heatmap: bool = True) -> np.ndarray:
         """(2h + gap, 3w + 2 gap, 3) mosaic in the nuScenes layout."""
@@ -740,7 +827,7 @@ class Session:
             sample = self.backend.sample(result.sample_token)
             images = self.backend.display_images(sample)
             single = len(result.answers) == 1
-            grid = self.backend.models.models[result.answers[0].model_name].token_grid
+            grid = self.backend.models.models[result.answers[0].model_name].bev_grid
             overlays = overlay_sample(
                 sample,
                 images,
@@ -772,6 +859,212 @@ class Session:
             )
         return build_report(entries)
 
+    # -- probes: selected object, counterfactual, c-tags -----------------------------------------
+
+    def select_box(self, box_token: str | None) -> Box3D | None:
+        """Select a box of the shown sample (None: clear); it is what the probes act on."""
+        token = self.sample_token
+        if box_token is None or token is None:
+            self._selected = None
+            return None
+        box = next((b for b in self.backend.sample(token).boxes if b.token == box_token), None)
+        if box is None:
+            raise SessionError("that object is not in the shown key frame; click one of its boxes")
+        self._selected = (token, box_token)
+        return box
+
+    @property
+    def selected_box(self) -> Box3D | None:
+        """The selected box when it belongs to the shown sample."""
+        selected, token = self._selected, self.sample_token
+        if selected is None or selected[0] != token:
+            return None
+        return next((b for b in self.backend.sample(token).boxes if b.token == selected[1]), None)
+
+    def probe_unavailable(self) -> str | None:
+        """Why the counterfactual probe is off (a recorded dataroot), or None when it works."""
+        world = self.backend.world
+        return world if isinstance(world, str) else None
+
+    @property
+    def counterfactual_view(self) -> CounterfactualView | None:
+        """The counterfactual of the shown sample, until Restore or a new edit."""
+        probe = self._probe
+        return probe[1] if probe is not None and probe[0] == self.sample_token else None
+
+    def counterfactual(self, edit: Edit, progress: Progress | None = None) -> CounterfactualView:
+        """Edit the shown key frame's world, re-render its cameras, re-encode it and re-ask the last
+        question of this key frame to the model(s) that answered it. Bad input: SessionError, and
+        nothing changes."""
+        unavailable = self.probe_unavailable()
+        if unavailable is not None:
+            raise SessionError(unavailable)
+        record = self._current_record()
+        if record is None:
+            raise SessionError(
+                "ask a question about this key frame first: the probe re-asks it after the edit"
+            )
+        t0 = time.perf_counter()
+        original = self.backend.sample(record.result.sample_token)
+        with self._lock:
+            if self._asking:
+                raise SessionError("still answering your previous question")
+            self._asking = True
+        try:
+            try:
+                _progress(progress, "re-rendering the six cameras…")
+                edited, description = self.backend.counterfactual_sample(original, edit)
+            except ProbeError as e:
+                raise SessionError(str(e)) from None
+            render_s = time.perf_counter() - t0
+            names = [a.model_name for a in record.result.answers]
+            question = record.result.question
+            try:
+                futures = self.backend.qa.ask_many(names, edited.token, question, progress, False, wait=True)
+                qas = [f.result(timeout=ANSWER_TIMEOUT_S) for f in futures]
+            except (QaBusy, QaRefused) as e:
+                raise SessionError(str(e)) from e
+            except Exception as e:
+                log.exception("counterfactual question failed")
+                raise SessionError(f"the model failed: {_describe(e)}") from e
+        finally:
+            with self._lock:
+                self._asking = False
+        answers = tuple(
+            ProbeAnswer(
+                model_name=qa.model_name,
+                before=record.result.answer(qa.model_name).text or "(no answer)",
+                after=qa.answer.text or "(no answer)",
+                before_map=record.whole_maps[qa.model_name],
+                after_map=(after := self.backend.shown_map(qa, qa.attention.whole)),
+                difference=after - record.whole_maps[qa.model_name],
+            )
+            for qa in qas
+        )
+        view = CounterfactualView(
+            edit=edit,
+            description=description,
+            question=question,
+            sample=edited,
+            original_boxes=tuple(original.boxes),
+            images=self.backend.display_images(edited),
+            answers=answers,
+            grid=self.backend.models.models[names[0]].bev_grid,
+            scale=shared_scale(*(m for a in answers for m in (a.before_map, a.after_map))),
+            diff_scale=symmetric_scale(*(a.difference for a in answers)),
+            render_s=render_s,
+            answer_s=time.perf_counter() - t0 - render_s,
+            seconds=time.perf_counter() - t0,
+        )
+        self._probe = (original.token, view)
+        return view
+
+    def restore(self) -> None:
+        """Undo the counterfactual: the shown key frame is the recorded one again."""
+        self._probe = None
+
+    def ask_about(
+        self, box_token: str | None = None, template: int = 0, progress: Progress | None = None
+    ) -> TurnResult:
+        """Ask a DriveLM-style question about a box (default: the selected one) by its c-tag."""
+        token = self.sample_token
+        box_token = box_token if box_token is not None else (self._selected[1] if self._selected else None)
+        if token is None or box_token is None:
+            return TurnResult(TurnStatus.INVALID, "click a box in the 3D view first", "", token or "")
+        sample = self.backend.sample(token)
+        box = next((b for b in sample.boxes if b.token == box_token), None)
+        if box is None:
+            return TurnResult(TurnStatus.INVALID, "that object is not in the shown key frame", "", token)
+        try:
+            tag = box_tag(sample, box)
+        except ProbeError as e:
+            return TurnResult(TurnStatus.INVALID, str(e), "", token)
+        self._selected = (token, box_token)
+        return self.ask(object_question(template, tag), progress=progress, with_faithfulness=False)
+
+    def ctags(self) -> list[TagLink]:
+        """The c-tags of the latest turn on the shown sample (question, answers, ground truth), each
+        linked to the box it names."""
+        record = self._current_record()
+        token = self.sample_token
+        if record is None or token is None:
+            return []
+        result = record.result
+        texts = [("question", result.question)] + [(a.model_name, a.text) for a in result.answers]
+        if result.ground_truth:
+            texts.append(("ground truth", result.ground_truth))
+        return link_tags(texts, self.backend.sample(token))
+
+    def box_at_pixel(self, camera_name: str, u: float, v: float) -> Box3D | None:
+        """The nearest box the ray through pixel (u, v) of a camera (dataset size) hits, or None."""
+        sample = self.backend.sample(self.sample_token or "")
+        camera = sample.cameras.get(camera_name)
+        if camera is None:
+            raise SessionError(f"no camera named {_shown(camera_name)}")
+        origin, direction = pixel_ray_ego(camera, u, v)
+        index = pick_box(sample.boxes, origin, direction)
+        return None if index is None else sample.boxes[index]
+
+    def _probe_overlays(self, sample: Sample, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The selected box in yellow and the c-tags of the latest turn drawn on their cameras."""
+        selected = self.selected_box
+        if selected is not None:
+            images = draw_highlight(images, sample, selected)
+        links = self.ctags()
+        return (
+            draw_tags(images, sample, links, selected.token if selected is not None else None)
+            if links
+            else images
+        )
+
+    # -- closed-loop replay ------------------------------------------------------------------------
+
+    def replay_unavailable(self) -> str | None:
+        """Why no scenario can be replayed (a checkpoint without a planner), or None."""
+        return self.backend.replay.unavailable()
+
+    @property
+    def scenario_replay(self) -> ScenarioReplay | None:
+        """This tab's last finished replay."""
+        return self._replay
+
+    def run_scenario(
+        self, kind: object, variant: object, seed: object, progress: Progress | None = None
+    ) -> ScenarioReplay | None:
+        """Both models drive the scenario (cached: a second look is instant); None when Cancel stopped
+        it. SessionError on bad input or while another scenario runs, and nothing changes."""
+        try:
+            key = ScenarioKey.parse(kind, variant, seed)
+        except ReplayError as e:
+            raise SessionError(str(e)) from None
+        cancel = threading.Event()
+        with self._lock:
+            if self._replay_cancel is not None:
+                raise SessionError("this tab is already running a scenario; wait for it or press Cancel")
+            self._replay_cancel = cancel
+        try:
+            replay = self.backend.replay.run(key, cancel, progress)
+        except ReplayError as e:
+            raise SessionError(str(e)) from None
+        except ReplayCancelled:
+            return None
+        except Exception as e:  # a model or renderer failure: say so in the panel, keep the server up
+            log.exception("scenario replay failed")
+            raise SessionError(f"the replay failed: {_describe(e)}") from e
+        finally:
+            with self._lock:
+                self._replay_cancel = None
+        self._replay = replay
+        return replay
+
+    def cancel_scenario(self) -> bool:
+        """Stop this tab's run at its next planning step; False when none is running."""
+        cancel = self._replay_cancel
+        if cancel is None:
+            return False
+        cancel.set()
+        return True
+
 
 def _enum(kind: type[enum.Enum], value: object, what: str):
     if isinstance(value, kind):
@@ -784,10 +1077,10 @@ def _enum(kind: type[enum.Enum], value: object, what: str):
 
 
 def _wait(submit: Callable[[], Future]):
-    """Submit a worker job and wait for it; busy and model failures become SessionErrors."""
+    """Submit a worker job and wait for it; busy, refused and model failures become SessionErrors."""
     try:
         future = submit()
-    except QaBusy as e:
+    except (QaBusy, QaRefused) as e:
         raise SessionError(str(e)) from e
     try:
         return future.result(timeout=ANSWER_TIMEOUT_S)
@@ -810,6 +1103,11 @@ def _without_attention(result: TurnResult) -> TurnResult:
         for a in result.answers
     )
     return dataclasses.replace(result, answers=answers)
+
+
+def _progress(progress: Progress | None, text: str) -> None:
+    if progress is not None:
+        progress(text)
 
 
 def _shown(value: object, limit: int = 80) -> str:

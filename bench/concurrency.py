@@ -145,7 +145,7 @@ def _backend(dataroot: Path, llm_arg: str, waiting_line: int):
 
         ensure_demo(dataroot)
     paths = resolve_dataset(dataroot, None, None)
-    llm = load_llm(llm_spec_from_arg(llm_arg))
+    llm = load_llm(llm_spec_from_arg(llm_arg, packed=True))
     models = load_models(llm, {"baseline": DEFAULT_BASELINE, "distilled": DEFAULT_DISTILLED})
     return Backend.open(paths, models, waiting_line=waiting_line)
 

@@ -129,7 +129,20 @@ BENCHES: tuple[Bench, ...] = (
                 "x",
                 "`reprefill_2500_s` / `followup_2500_s`: as above with 2,500 BEV tokens, in the same process",
             ),
-            Headline("decode", ("decode_tokens_per_s",), "tokens/s"),
+            Headline("decode, 4-bit linears (the default)", ("decode_tokens_per_s",), "tokens/s"),
+            Headline("decode, fp32 (the reference)", ("decode_fp32_tokens_per_s",), "tokens/s"),
+            Headline(
+                "decode speed-up of the 4-bit path",
+                ("decode_speedup_vs_fp32",),
+                "x",
+                "`decode_tokens_per_s` / `decode_fp32_tokens_per_s`: the same follow-up decoded on SmolLM2's "
+                "4-bit linears and on its fp32 weights, one after the other in one process",
+            ),
+            Headline("decode bandwidth bound, 4-bit path", ("bandwidth_bound_tokens_per_s",), "tokens/s"),
+            Headline("greedy answers equal to the fp32 path", ("answers_equal_fp32_share",), "share"),
+            Headline("llama.cpp decode, same GGUF and threads", ("llamacpp_tokens_per_s",), "tokens/s"),
+            Headline("prefill 625 BEV tokens, default path", ("prefill_bev_625_s",), "s"),
+            Headline("prefill 625 BEV tokens, fp32 path", ("prefill_bev_625_fp32_s",), "s"),
         ),
     ),
     Bench(
@@ -215,6 +228,27 @@ BENCHES: tuple[Bench, ...] = (
             Headline("throughput", ("answers_per_s",), "answers/s"),
         ),
         timeout_s=1800,
+    ),
+    Bench(
+        name="soak",
+        script="soak.py",
+        # A short soak, so that the report says the server holds up over minutes of use; the 30-minute
+        # one is `python bench/soak.py` on its own. `duration_s` says how long it ran.
+        args=("--minutes", "10", "--window-minutes", "2", "--warmup-minutes", "2"),
+        quick_args=("--minutes", "1", "--window-minutes", "0.5", "--warmup-minutes", "0.25"),
+        repeats_flag=None,
+        repeats=1,
+        medians="one soak of `duration_s` seconds against serve.py (SmolLM2, shipped checkpoints, 4 "
+        "websocket tabs); p50/p95 per window over its answers",
+        headlines=(
+            Headline("soak length", ("duration_s",), "s"),
+            Headline("answers", ("answers",), "answers"),
+            Headline("lost", ("lost",), "answers"),
+            Headline("swapped", ("swapped",), "answers"),
+            Headline("RSS growth after warm-up", ("rss_mb", "growth_after_warmup"), "MB"),
+            Headline("p95 last window / first", ("p95_last_over_first",), "x"),
+        ),
+        timeout_s=3600,
     ),
 )
 

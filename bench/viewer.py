@@ -9,6 +9,11 @@
   images already cached. Goal ≤ 300 ms.
 - ``overlays``: bench/overlays.py's comparison of our box + heatmap drawing with nuscenes-devkit's
   ``render_sample_data`` for the same boxes (``speedup_vs_devkit``; goal ≥ 10x).
+- ``counterfactual_s``: the counterfactual round trip through ``Session.counterfactual`` (rebuild of the
+  generated world, remove the nearest object, re-render six cameras with the generator's renderer,
+  re-encode with the history rule, re-ask the distilled model a short question): median seconds, with
+  the render and the re-encode + answer parts, after one warm-up edit (world rebuild, renderer caches).
+  Goal ≤ 4 s.
 - ``question_ms``: question -> answer + heatmap through ``Session.ask`` for the first question on a
   sample (BEV encoding + prefix prefill + answer) and follow-ups (cached prefix), with and without the
   faithfulness check. Goal: follow-up ≤ 1.5 s.
@@ -45,6 +50,7 @@ def main() -> None:
     parser.add_argument("--llm", default="smollm2")
     parser.add_argument("--switches", type=int, default=10, help="sample switches timed")
     parser.add_argument("--questions", type=int, default=3, help="follow-up questions timed per variant")
+    parser.add_argument("--counterfactuals", type=int, default=3, help="counterfactual round trips timed")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-overlays", action="store_true", help="leave out the devkit comparison")
     parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
@@ -64,6 +70,7 @@ def main() -> None:
             "startup_s": round(load_s, 2),
             # Questions first: the switch timing's tab encodes samples ahead, which would warm the cache.
             "question_ms": _time_questions(backend, args.questions),
+            "counterfactual_s": _time_counterfactuals(backend, args.counterfactuals),
             "sample_switch_ms": _time_switches(backend, args.switches),
         }
     finally:
@@ -87,7 +94,7 @@ def _backend(args):
 
         ensure_demo(args.dataroot)
     paths = resolve_dataset(args.dataroot, args.version, None)
-    llm = load_llm(llm_spec_from_arg(args.llm))
+    llm = load_llm(llm_spec_from_arg(args.llm, packed=True))  # as serve.py loads it by default
     checkpoints = {
         "baseline": REPO / "checkpoints" / "baseline",
         "distilled": REPO / "checkpoints" / "distilled",
@@ -171,6 +178,35 @@ def _time_questions(backend, follow_ups: int) -> dict:
             "answer_tokens": tokens,
         }
     return out
+
+
+def _time_counterfactuals(backend, runs: int) -> dict:
+    """Remove one object after another from key frame 2 (history applies) and re-ask QUESTIONS[0]."""
+    from app.probes import RemoveObject
+
+    session = backend.new_session()
+    session.open_scene(backend.scene_names()[0])
+    session.set_model_choice("distilled")
+    if session.probe_unavailable() is not None:
+        return {"skipped": session.probe_unavailable()}
+    session.select_sample(min(2, session.num_samples - 1))
+    if not session.ask(QUESTIONS[0], with_faithfulness=False).ok:
+        raise RuntimeError("question failed")
+    boxes = sorted(session.view().sample.boxes, key=lambda b: b.distance)
+    totals, renders, answers = [], [], []
+    session.counterfactual(RemoveObject(boxes[-1].token))  # warms the world rebuild and renderer caches
+    for box in boxes[:runs]:
+        view = session.counterfactual(RemoveObject(box.token))
+        totals.append(view.seconds)
+        renders.append(view.render_s)
+        answers.append(view.answer_s)
+        session.restore()
+    return {
+        "runs": len(totals),
+        "median_s": round(statistics.median(totals), 2),
+        "render_median_s": round(statistics.median(renders), 2),
+        "encode_and_answer_median_s": round(statistics.median(answers), 2),
+    }
 
 
 def _time_overlays() -> dict:

@@ -21,3 +21,11 @@ stage align runs/align --init runs/detect
 stage distill runs/distill --init runs/align
 stage plan checkpoints/baseline --init runs/align
 stage plan checkpoints/distilled --init runs/distill
+# The learning curve (devkit mAP / NDS of every snapshot and stage artifact against training time) for
+# the model card; it needs nuscenes-devkit's venv (scripts/setup_devkit.sh).
+if [ -x .venv-devkit/bin/python ]; then
+  $PY scripts/learning_curve.py runs/detect runs/align runs/distill --val data/val \
+    --out checkpoints/distilled/learning_curve.json --png checkpoints/distilled/learning_curve.png
+else
+  echo "learning curve skipped: run scripts/setup_devkit.sh, then scripts/learning_curve.py" >&2
+fi

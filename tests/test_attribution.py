@@ -1,5 +1,5 @@
-"""Attribution maps (raw attention, rollout, relevancy) and the faithfulness score, on hand-computed
-cases and the tiny backend."""
+"""Attribution maps (raw attention, rollout, relevancy, token activation map), their carry-back to the
+BEV grid, and the faithfulness score, on hand-computed cases and the tiny backend."""
 
 from __future__ import annotations
 
@@ -8,17 +8,22 @@ import torch
 
 from model.lm.attribution import (
     Knockout,
+    MapMethod,
+    _remove_interference,
+    answer_map,
     faithfulness,
+    rank_gaussian_filter,
     raw_attention,
     relevancy,
     relevancy_rows,
     rollout,
     rollout_rows,
     sink_cells,
+    token_activation_map,
 )
 from model.lm.bevlm import Answer, BevLM, BevLmConfig
 from model.lm.llm import TinySpec, load_llm
-from model.lm.projector import ProjectorConfig
+from model.lm.projector import Downsample, ProjectorConfig, TokenDownsampler
 
 C, BEV_HW, GRID = 8, (8, 8), (4, 4)
 N = GRID[0] * GRID[1]
@@ -168,3 +173,54 @@ def test_faithfulness_sign_on_constructed_maps(model, sample):
     assert zero.num_knocked_out == 2 and zero.knockout is Knockout.ZERO  # 10 % of 16 cells, rounded
     with pytest.raises(ValueError, match="token grid"):
         faithfulness(model, tokens, QUESTION, answer.token_ids, oracle[:2])
+
+
+def test_rank_gaussian_filter_removes_a_spike_and_keeps_a_blob():
+    heat = torch.zeros(7, 7)
+    heat[1, 1] = 1.0  # a lone spike
+    heat[4:7, 4:7] = 0.8  # a coherent 3x3 blob
+    out = rank_gaussian_filter(heat)
+    assert out[1, 1] < 0.2  # the spike is the top rank of its window: little weight
+    assert out[5, 5] == pytest.approx(0.8)  # a constant window keeps its value
+    assert int(out.argmax()) == 5 * 7 + 5
+    assert torch.equal(rank_gaussian_filter(torch.zeros(3, 3)), torch.zeros(3, 3))
+
+
+def test_interference_removal_is_the_least_squares_residual():
+    context = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    target = torch.tensor([2.0, 2.0, 0.0, 1.0])  # twice the context, plus its own cell 3
+    cleaned = _remove_interference(target, context, torch.tensor([1.0]))
+    torch.testing.assert_close(cleaned, torch.tensor([0.0, 0.0, 0.0, 1.0]))
+    # no context, or context that activates nothing: the map stays
+    torch.testing.assert_close(_remove_interference(target, context[:0], torch.zeros(0)), target)
+    torch.testing.assert_close(_remove_interference(target, context, torch.zeros(1)), target)
+
+
+def test_token_activation_map_reads_the_lm_head(model, sample):
+    tokens, answer = sample
+    tam = token_activation_map(model, tokens, QUESTION, answer)
+    T = len(answer.token_ids)
+    assert tam.per_token.shape == (T, *GRID) and tam.whole.shape == GRID
+    assert float(tam.whole.max()) == pytest.approx(1.0) and float(tam.whole.min()) >= 0
+    assert 0.0 <= tam.whole_bev_share <= 1.0
+    assert answer_map(MapMethod.TAM, model, tokens, QUESTION, answer).whole.shape == GRID
+
+
+def test_carry_back_max_pool_goes_to_the_winning_cells():
+    down = TokenDownsampler(Downsample.MAX_POOL, 2, (4, 4), (2, 2))
+    bev = torch.zeros(1, 2, 4, 4)
+    bev[0, 0, 0, 1] = 5.0  # window (0, 0): both channels peak at cell (0, 1) ...
+    bev[0, 1, 0, 1] = 3.0
+    bev[0, 0, 3, 3] = 1.0  # ... window (1, 1): one channel at (3, 3), the other at (2, 2)
+    bev[0, 1, 2, 2] = 1.0
+    token_map = torch.tensor([[1.0, 0.0], [0.0, 0.5]])
+    hi = down.carry_back(token_map, down.cell_weights(bev))
+    assert hi.shape == (4, 4)
+    assert hi[0, 1] == 1.0 and hi[0, 0] == 0.0 and hi[1, 1] == 0.0  # the winner keeps the value
+    assert hi[3, 3] == 0.5 and hi[2, 2] == 0.5  # a tie shares the top
+    assert int(hi.argmax()) == 1  # the peak stays in the peak token's window
+    avg_down = TokenDownsampler(Downsample.AVG_POOL, 2, (4, 4), (2, 2))
+    avg = avg_down.carry_back(token_map, avg_down.cell_weights(bev))
+    torch.testing.assert_close(avg[:2, :2], torch.ones(2, 2))  # spread evenly
+    with pytest.raises(ValueError, match="carry_back needs"):
+        down.carry_back(torch.zeros(3, 3), down.cell_weights(bev))

@@ -4,18 +4,17 @@ clicks Ask, waits for the answer, saves ``artifacts/browser.png``, and fails on 
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import viser
-from test_session import TinySplit, make_backend
+from test_probes import write_generated_split
+from test_session import make_backend
+from viewer_server import wait_until
 
-from app.config import resolve_dataset
 from app.panels import attach
 from app.session import Backend
-from model.data.world.generate import default_config, generate_split
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -43,10 +42,7 @@ pytestmark = pytest.mark.slow
 def served(tmp_path_factory) -> Iterator[tuple[str, Backend, dict]]:
     # A tiny generated world (one scene, two key frames, 320x180 cameras): rendered scenes, real boxes
     # and DriveLM questions, in a few seconds.
-    root = tmp_path_factory.mktemp("browser_world")
-    generate_split(root, default_config("demo", scenes=1, seconds=1.0, scale=0.2, workers=1), progress=False)
-    split = TinySplit(resolve_dataset(root, None, None), [], [])
-    backend = make_backend(split)
+    backend = make_backend(write_generated_split(tmp_path_factory.mktemp("browser_world")))
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     tabs = attach(server, backend)
     yield f"http://127.0.0.1:{server.get_port()}", backend, tabs
@@ -74,18 +70,18 @@ def test_page_asks_and_answers_in_chromium(served):
             page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
             page.goto(url)
             page.wait_for_selector("canvas", timeout=30_000)
-            page.get_by_role("button", name="Ask").wait_for(timeout=30_000)
+            page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=30_000)
             # The tab's widgets are built on connect; the mosaic shows once the first sample is drawn.
-            _wait(lambda: len(tabs) == 1, 30)
+            wait_until(lambda: len(tabs) == 1, 30)
             tab = next(iter(tabs.values()))
             page.locator("img").first.wait_for(timeout=30_000)
 
             box = page.locator(f"xpath={QUESTION_INPUT}").first
             box.click()
             box.fill(QUESTION)  # the first perception question of every generated key frame
-            page.get_by_role("button", name="Ask").click()
+            page.get_by_role("button", name="Ask", exact=True).click()
             page.get_by_text("ground truth").first.wait_for(timeout=180_000)
-            _wait(lambda: tab.scene_view.heatmap.visible, 120)
+            wait_until(lambda: tab.scene_view.heatmap.visible, 120)
             page.wait_for_timeout(1500)  # let the last image updates paint
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "browser.png"))
@@ -95,10 +91,80 @@ def test_page_asks_and_answers_in_chromium(served):
     assert not errors, "JavaScript errors:\n" + "\n".join(errors)
 
 
-def _wait(condition, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        time.sleep(0.05)
-    raise AssertionError("condition not reached in time")
+def test_point_edit_and_ask_about_an_object_in_chromium(served):
+    """As a user: ask, click a box in the 3D view, Remove object (answers and maps before/after), Restore,
+    then Ask about it (the question carries the object's c-tag, drawn on its camera)."""
+    if not CHROMIUM.is_file():
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")
+    from playwright.sync_api import sync_playwright
+
+    from app.probes import box_tag
+
+    url, _backend, tabs = served
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
+            known = set(tabs)
+            page.goto(url)
+            page.wait_for_selector("canvas", timeout=30_000)
+            page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=30_000)
+            wait_until(lambda: set(tabs) - known, 180)  # the tab is registered once built (slow when loaded)
+            tab = tabs[max(set(tabs) - known)]
+            page.locator("img").first.wait_for(timeout=30_000)
+            box_input = page.locator(f"xpath={QUESTION_INPUT}").first
+            box_input.click()
+            box_input.fill(QUESTION)
+            page.get_by_role("button", name="Ask", exact=True).click()
+            wait_until(lambda: tab.session.has_heatmap(), 180)
+
+            # Point the tab's 3D camera at a box the cameras see, then click the middle of the canvas.
+            sample = tab.session.view().sample
+            target = next(b for b in sorted(sample.boxes, key=lambda b: b.distance) if _tagged(sample, b))
+            x, y, z = (float(v) for v in target.center_ego)
+            tab.target.camera.up_direction = (0.0, 0.0, 1.0)
+            tab.target.camera.position = (x - 6.0, y, z + 6.0)
+            tab.target.camera.look_at = (x, y, z)
+            page.wait_for_timeout(1500)
+            canvas = page.locator("canvas").first.bounding_box()
+            assert canvas is not None
+            page.mouse.click(canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2)
+            wait_until(lambda: tab.session.selected_box is not None, 30)
+            assert tab.session.selected_box.token == target.token
+
+            remove = page.get_by_role("button", name="Remove object")
+            wait_until(lambda: remove.is_enabled(), 30)
+            remove.click()
+            page.get_by_text("after:").first.wait_for(timeout=180_000)
+            view = tab.session.counterfactual_view
+            assert view is not None and target.token not in {b.token for b in view.sample.boxes}
+            assert any(not (a.before_map == a.after_map).all() for a in view.answers)  # the map changed
+            assert tab.probe_maps.visible and tab.probe_cameras.visible
+            page.get_by_role("button", name="Restore").click()
+            wait_until(lambda: tab.session.counterfactual_view is None, 30)
+
+            page.get_by_role("button", name="Ask about it").click()
+            page.get_by_text("What is the moving status of object").first.wait_for(timeout=180_000)
+            wait_until(lambda: any(link.box_token == target.token for link in tab.session.ctags()), 120)
+            tag = box_tag(sample, target)
+            mosaic = tab.mosaic.image  # the selected object's c-tag marker is yellow on its camera
+            wait_until(lambda: (tab.mosaic.image == (255, 230, 0)).all(axis=-1).any(), 60)
+            assert str(tag) in tab.session.last_turn.question and mosaic is not None
+            page.wait_for_timeout(1000)
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "browser_probes.png"))
+        finally:
+            browser.close()
+    assert not errors, "JavaScript errors:\n" + "\n".join(errors)
+
+
+def _tagged(sample, box) -> bool:
+    from app.probes import ProbeError, box_tag
+
+    try:
+        box_tag(sample, box)
+    except ProbeError:
+        return False
+    return True

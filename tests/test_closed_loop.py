@@ -18,7 +18,7 @@ from model.data.sample import Box3D
 from model.data.world.__main__ import main as generate_main
 from model.data.world.scenarios import FrontalVehicle, ScenarioScene, StationaryObstacle, build_scenario
 from model.data.world.state import AgentSpec, AgentState
-from model.eval.closed_loop import (
+from model.drive.closed_loop import (
     CheckpointDriver,
     ClosedLoopConfig,
     EgoState,
@@ -31,8 +31,8 @@ from model.eval.closed_loop import (
     evaluate_closed_loop,
     rollout,
 )
+from model.drive.planning import HORIZONS_S
 from model.eval.open_loop import boxes_in_frame, evaluate_open_loop
-from model.eval.planning import HORIZONS_S
 from model.lm.checkpoint import CheckpointError, save_checkpoint
 from model.train.config import tiny_preset
 

@@ -11,9 +11,9 @@ import numpy as np
 from model.data import geometry
 from model.data.world import agents, layout, questions
 from model.data.world.state import AgentSpec, AgentState
-from model.eval import closed_loop, planning
-from model.eval.closed_loop import EgoState, ego_touches
-from model.eval.planning import OrientedBoxes, plan_collisions
+from model.drive import closed_loop, planning
+from model.drive.closed_loop import EgoState, ego_touches
+from model.drive.planning import OrientedBoxes, plan_collisions
 
 
 def test_every_collision_check_uses_the_one_footprint_and_overlap_test():

@@ -104,3 +104,11 @@ def test_command_scores_ground_truth_and_refuses_a_bad_checkpoint(ring, tmp_path
     assert detection_main([str(tmp_path / "nope"), "--data", str(root), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "nope" in err[0]
+    # a checkpoint whose config names no model (a training state's bare weights): one line, no traceback
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "config.json").write_text(json.dumps({"format": "bevlm-checkpoint", "version": 1, "config": {}}))
+    (bare / "model.safetensors").write_bytes(b"")
+    assert detection_main([str(bare), "--data", str(root), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "bare" in err[0]

@@ -14,10 +14,10 @@ import torch
 from model.assemble import build_bevlm, load_bevlm
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, iter_qa, load_drivelm
 from model.data.split import TrainSplit
+from model.drive.planning import SCENARIO_TYPES, ClosedLoopRun, summarize_over_seeds
 from model.eval.__main__ import main
 from model.eval.language import load_drivelm_predictions
 from model.eval.options import Caps
-from model.eval.planning import SCENARIO_TYPES, ClosedLoopRun, summarize_over_seeds
 from model.eval.qa_eval import (
     BevStore,
     Query,
@@ -126,8 +126,11 @@ def test_quick_scores_detection_with_the_devkit(quick):
     assert headline["detection_map"]["distilled"] == detection["models"]["distilled"]["mAP"]
     assert {"baseline", "distilled", "majority", "probe", "detection_rule"} <= set(headline["existence_avg"])
     for name in ("baseline", "distilled"):
-        pointing = json.loads((out / "results.json").read_text())["pointing"]["models"][name]
-        assert pointing["yes_questions"] >= 0 and "opposite_pairs" in pointing
+        pointing = json.loads((out / "results.json").read_text())["pointing"]
+        assert set(pointing["models"][name]) == {"mean", "rollout", "relevancy", "tam"}
+        for scores in pointing["models"][name].values():
+            assert scores["yes_questions"] >= 0 and "opposite_pairs" in scores
+        assert pointing["default_method"] in pointing["models"][name]
     assert "### Where the answers looked (pointing game)" in (out / "tables.md").read_text()
     lo, hi = headline["existence_ci_vs_majority"]["distilled"]
     assert lo <= headline["existence_avg"]["distilled"] - headline["existence_avg"]["majority"] <= hi

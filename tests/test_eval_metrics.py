@@ -15,6 +15,18 @@ from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH, make_transform, rot_
 from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES, Box3D, CameraView, DataError, Sample
 from model.data.world.questions import QUESTION_STATUSES, existence_question, make_drivelm_scene
+from model.drive.planning import (
+    ClosedLoopRun,
+    OrientedBoxes,
+    collision_rates,
+    impact_speed,
+    l2_at_mean_per_plan,
+    l2_report,
+    neuroncap_score,
+    plan_collisions,
+    summarize_over_seeds,
+    summarize_runs,
+)
 from model.eval import language
 from model.eval.ego3d_eval import ego3d_scores, parse_choice, parse_distance, unparsed_distance_error
 from model.eval.existence import (
@@ -35,18 +47,6 @@ from model.eval.language import (
     save_drivelm_predictions,
 )
 from model.eval.metrics import binary_scores, existence_report
-from model.eval.planning import (
-    ClosedLoopRun,
-    OrientedBoxes,
-    collision_rates,
-    impact_speed,
-    l2_at_mean_per_plan,
-    l2_report,
-    neuroncap_score,
-    plan_collisions,
-    summarize_over_seeds,
-    summarize_runs,
-)
 from model.eval.rows import unparsed_majority
 from model.eval.tables import (
     PAPER_TABLE1,

@@ -14,7 +14,7 @@ from test_session import YES_NO_Q, make_backend, write_tiny_split
 
 from app.chat import escape_markdown
 from app.overlays import CLASS_COLORS
-from app.panels import WHOLE_ANSWER, TabUi
+from app.panels import NO_BOX, WHOLE_ANSWER, TabUi
 from app.session import Backend
 
 
@@ -49,7 +49,7 @@ def test_widgets_exist_and_show_the_first_sample(ui, backend):
     assert ui.scene_dropdown.options == tuple(backend.scene_names())
     assert ui.sample_slider.max == 3 and ui.sample_slider.value == 1  # 1-based for people
     assert ui.model_dropdown.options == ("distilled", "baseline", "both")
-    assert ui.method_dropdown.options == ("mean", "rollout", "relevancy")
+    assert ui.method_dropdown.options == ("mean", "rollout", "relevancy", "tam")
     assert len(ui.drivelm_dropdown.options) == 4  # placeholder + three questions
     mosaic = ui.mosaic.image
     assert mosaic.shape == (2 * 90 + 4, 3 * 160 + 8, 3)
@@ -159,10 +159,34 @@ def test_a_failing_background_refresh_is_logged_and_shown(ui, caplog):
     assert record.exc_info is not None and "mosaic exploded" in str(record.exc_info[1])
 
 
+def test_text_typed_during_an_answer_stays(ui):
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True  # the ask thread starts with this text ...
+    ui.question.value = "What is behind the ego car?"  # ... and the user types the next one meanwhile
+    wait_for(lambda: "Is the road clear?" in ui.conversation.content and not ui.ask_button.disabled)
+    assert ui.question.value == "What is behind the ego car?"
+
+
 def test_box_click_shows_its_details(ui):
     box = ui.scene_view.shown_boxes[0]
     ui.show_box_details(box)  # what the batched mesh's click callback calls
     assert "**car**" in ui.box_details.content and f"{box.distance:.1f} m" in ui.box_details.content
+
+
+def test_a_frame_change_resets_the_selected_object_and_the_answer_token(ui):
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True
+    wait_for(lambda: "Is the road clear?" in ui.conversation.content and not ui.token_dropdown.disabled)
+    ui.token_dropdown.value = ui.token_dropdown.options[1]
+    ui.show_box_details(ui.scene_view.shown_boxes[0])
+    assert "**car**" in ui.box_details.content and not ui.ask_about_button.disabled
+    ui.sample_slider.value = 2  # the next key frame
+    wait_for(lambda: ui.box_details.content == NO_BOX)
+    wait_for(lambda: ui.token_dropdown.value == WHOLE_ANSWER and ui.token_dropdown.disabled)
+    wait_for(lambda: ui.ask_about_button.disabled)  # nothing selected on this frame to ask about
+    ui.sample_slider.value = 1  # back: the answer asked there is selectable again, from its whole
+    wait_for(lambda: not ui.token_dropdown.disabled)
+    assert ui.token_dropdown.value == WHOLE_ANSWER
 
 
 def test_export_sends_a_report(ui):

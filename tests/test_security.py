@@ -18,7 +18,7 @@ from test_fuzz_question import REPORT_TAGS, Rendered, check_chat_markdown
 from test_session import YES_NO_Q, TinySplit, make_backend, write_tiny_checkpoint, write_tiny_split
 
 import serve
-from app.config import DEFAULT_HOST, ServeConfig, is_loopback, resolve_dataset
+from app.config import DEFAULT_HOST, EXPOSED_ADVICE, ServeConfig, is_loopback, resolve_dataset
 from app.models import BASELINE, DISTILLED, load_models
 from app.session import Backend, SessionError, read_split
 from model.assemble import ModelLoadError, build_bevlm
@@ -93,9 +93,19 @@ def test_exposed_hosts_are_warned_about(host, warned, tmp_path, capsys):
     lines = capsys.readouterr().err.splitlines()
     warnings = [line for line in lines if line.startswith("warning: --host")]
     assert len(warnings) == (1 if warned else 0), lines
+    # viser has no hook for an access secret: the warning comes with how to show a demo safely instead.
+    assert lines.count(f"advice: {EXPOSED_ADVICE}") == (1 if warned else 0), lines
     if warned:
         assert "not a loopback address" in warnings[0] and host in warnings[0]
+        assert "SSH tunnel" in EXPOSED_ADVICE and "reverse proxy" in EXPOSED_ADVICE
     assert is_loopback(host) is not warned
+
+
+def test_the_readme_says_how_to_show_a_demo_safely():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("**Showing a demo on a LAN.**") :].split("\n\n", 2)
+    advice = "\n\n".join(section[:2])
+    assert "ssh -N -L 8080:127.0.0.1:8080" in advice and "reverse proxy" in advice and "websockets" in advice
 
 
 def _listening_addresses(port: int) -> list[str]:

@@ -19,7 +19,7 @@ import torch
 
 from app.config import DatasetPaths, resolve_dataset
 from app.models import BASELINE, DISTILLED, ModelLoadError, load_models
-from app.qa import Method, QaBusy
+from app.qa import QaBusy, QaLimits
 from app.session import (
     Backend,
     GroundMap,
@@ -32,10 +32,12 @@ from app.session import (
     normalize_answer,
 )
 from model.assemble import build_bevlm
+from model.bev.planner import PlannerConfig, PlannerHead
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, save_drivelm
 from model.data.geometry import make_transform, rot_z, transform_points
 from model.data.nuscenes import NuScenesBuilder
 from model.data.rig import make_rig
+from model.lm.attribution import MapMethod
 from model.lm.checkpoint import save_checkpoint
 from model.lm.llm import TinySpec, load_llm
 from model.train.config import tiny_preset
@@ -54,14 +56,21 @@ class TinySplit:
     samples: list[list[str]]  # per scene, in time order
 
 
-def write_tiny_checkpoint(out: Path, seed: int = 0) -> Path:
-    """A seeded-random checkpoint the tiny LLM (what ``--llm tiny`` loads) can serve."""
+def write_tiny_checkpoint(out: Path, seed: int = 0, planner: bool = False) -> Path:
+    """A seeded-random checkpoint the tiny LLM (what ``--llm tiny`` loads) can serve; with ``planner``
+    it also carries a planning head, as a plan-stage artifact (the shipped checkpoints) does."""
     llm = load_llm(TinySpec())
     config = tiny_preset().model
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = build_bevlm(config, llm)
-    return save_checkpoint(out, model.trainable_modules(), config={"model": config}, llm=llm)
+        modules = dict(model.trainable_modules())
+        saved: dict = {"model": config}
+        if planner:
+            planner_config = PlannerConfig(in_channels=config.encoder.embed_dim)
+            modules["planner"] = PlannerHead(planner_config)
+            saved["plan"] = {"planner": planner_config}
+    return save_checkpoint(out, modules, config=saved, llm=llm)
 
 
 def write_tiny_split(root: Path, scenes: int = 2, samples_per_scene: int = 3) -> TinySplit:
@@ -126,7 +135,12 @@ def write_tiny_split(root: Path, scenes: int = 2, samples_per_scene: int = 3) ->
 
 
 def make_backend(
-    split: TinySplit, llm=None, queue_size: int = 4, checkpoints: dict | None = None, waiting_line: int = 16
+    split: TinySplit,
+    llm=None,
+    queue_size: int = 4,
+    checkpoints: dict | None = None,
+    waiting_line: int = 16,
+    limits: QaLimits | None = None,
 ) -> Backend:
     llm = llm if llm is not None else load_llm(TinySpec())
     root = split.paths.dataroot
@@ -137,7 +151,7 @@ def make_backend(
             checkpoints[name] = directory if directory.exists() else write_tiny_checkpoint(directory, seed)
     models = load_models(llm, checkpoints)
     return Backend.open(
-        split.paths, models, queue_size=queue_size, max_new_tokens=6, waiting_line=waiting_line
+        split.paths, models, queue_size=queue_size, max_new_tokens=6, waiting_line=waiting_line, limits=limits
     )
 
 
@@ -235,9 +249,16 @@ def test_ask_gives_answer_heatmap_and_ground_truth(backend, split):
     assert any("encoding" in s for s in stages) and any("answering" in s for s in stages)
 
     heat = session.heatmap()
-    assert heat is not None and heat.bev_map.shape == (4, 4)
-    assert heat.grid.rows == 4 and heat.grid.x_range == backend.models.models[DISTILLED].bev_grid.x_range
+    # Shown on the BEV grid (8x8), carried back from the 4x4 tokens: the peak stays in the peak token's
+    # 2x2 window, and each window's top cell keeps its token's value.
+    assert heat is not None and heat.bev_map.shape == (8, 8)
+    assert heat.grid == backend.models.models[DISTILLED].bev_grid
     assert np.isfinite(heat.bev_map).all() and heat.bev_map.min() >= 0.0 and heat.bev_map.max() <= 1.0
+    tokens = answer.qa.attention.whole.numpy()  # (4, 4)
+    peak_row, peak_col = np.unravel_index(int(heat.bev_map.argmax()), heat.bev_map.shape)
+    assert tokens[peak_row // 2, peak_col // 2] == tokens.max()
+    windows = heat.bev_map.reshape(4, 2, 4, 2).max(axis=(1, 3))
+    np.testing.assert_allclose(windows, tokens, rtol=1e-6)
     assert heat.faithfulness is not None and math.isfinite(heat.faithfulness)
     # Follow-up on the same sample reuses the cached prefix: no encoding stage this time.
     stages.clear()
@@ -280,10 +301,10 @@ def test_token_layer_and_method_maps(backend, split):
     assert top.layers == range(1, 2) and both.layers == range(0, 2)
     with pytest.raises(SessionError, match="layer range"):
         session.set_layers(1, 0)
-    for method in (Method.ROLLOUT, Method.RELEVANCY):
+    for method in (MapMethod.ROLLOUT, MapMethod.RELEVANCY, MapMethod.TAM):
         session.set_method(method)
         view = session.heatmap()
-        assert view.method is method and view.bev_map.shape == (4, 4) and view.faithfulness is not None
+        assert view.method is method and view.bev_map.shape == (8, 8) and view.faithfulness is not None
     session.select_token(0)
     assert session.heatmap().token == 0  # relevancy per token (one backward pass per token)
     with pytest.raises(SessionError, match="attribution method"):
@@ -308,7 +329,7 @@ def test_compare_both_and_difference_map(backend, split):
     assert view.scale.vmax >= max(view.baseline.bev_map.max(), view.distilled.bev_map.max())
     session.set_ground(GroundMap.DIFFERENCE)
     shown = session.display_map()
-    assert shown is not None and shown.cmap.diverging and shown.bev_map.shape == (4, 4)
+    assert shown is not None and shown.cmap.diverging and shown.bev_map.shape == (8, 8)
     session.set_ground("baseline")
     assert not session.display_map().cmap.diverging
     # Position-wise token selection across the two answers.
@@ -466,6 +487,33 @@ def test_waiting_questions_are_answered_in_arrival_order(split, llm):
         backend.close()
 
 
+def test_maps_wait_in_line_instead_of_failing_busy(split, llm):
+    """A where-it-looked map asked for while the queue is full waits for its turn. It used to fail
+    "busy" at once: with four tabs asking, a tab's map lost its score right after its answer."""
+    backend = make_backend(split, llm, queue_size=1, waiting_line=2)
+    held = None
+    try:
+        (tab,) = _tabs(backend, split, 1)
+        assert tab.ask("Where is the truck?", with_faithfulness=False).ok
+        tab.set_method(MapMethod.ROLLOUT)
+        held = _HeldWorker(backend, tab.sample_token)  # the worker is busy and the queue full
+        views: list = []
+        thread = threading.Thread(target=lambda: views.append(tab.heatmap()))
+        thread.start()
+        for _ in range(600):  # until the rollout job has taken its place in the line
+            if backend.qa._line:
+                break
+            threading.Event().wait(0.05)
+        assert backend.qa._line and thread.is_alive()
+        held.release()
+        thread.join(timeout=120)
+        assert views and views[0].method is MapMethod.ROLLOUT and views[0].faithfulness is not None
+    finally:
+        if held is not None:
+            held.gate.set()
+        backend.close()
+
+
 def test_encode_ahead_fills_the_cache(backend, split):
     session = backend.new_session()
     session.open_scene(split.scene_names[1])
@@ -517,9 +565,9 @@ def test_default_path_smollm2_and_shipped_checkpoints(split):
         result = session.ask(YES_NO_Q, with_faithfulness=False)
         assert result.ok, result.message
         assert result.ground_truth == "Yes." and all(a.text for a in result.answers)
-        rows, cols = models.models[DISTILLED].model.token_grid
+        grid = models.models[DISTILLED].bev_grid  # the maps are shown at the BEV grid's 50x50 cells
         view = session.compare(with_faithfulness=False)
-        assert view is not None and view.difference.shape == (rows, cols)
+        assert view is not None and view.difference.shape == (grid.rows, grid.cols) == (50, 50)
     finally:
         backend.close()
 
@@ -547,3 +595,17 @@ def test_loopback_detection():
 
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.20")
+
+
+# Last in the file: it fills the module backend's encoding cache, which earlier tests expect empty.
+def test_every_turn_names_its_scene_and_key_frame(backend, split):
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    session.set_model_choice(ModelChoice.DISTILLED)
+    assert session.ask("Is the road clear?").ok
+    session.select_sample(1)
+    assert session.ask("Is the road clear?").ok
+    turns = [t.where for t in session.conversation.turns]
+    assert turns == [f"{split.scene_names[0]} · key frame 1", f"{split.scene_names[0]} · key frame 2"]
+    md = session.conversation_markdown()
+    assert md.index("key frame 1") < md.index("key frame 2")  # each tag above its own question

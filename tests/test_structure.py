@@ -1,4 +1,8 @@
-"""The package dependency graph points one way: data <- bev <- lm <- config <- assemble <- {train, eval, app}.
+"""The package dependency graph points one way: data <- bev <- lm <- config <- assemble <- drive <-
+{train, eval, app}.
+
+``model.drive`` (planning metrics and the closed-loop simulator) sits below the three users so that the
+evaluation's closed-loop benchmark and the viewer's replay run one simulator, not two.
 
 Read from the source with ``ast`` (every import, also those inside functions), so a shortcut that
 would let training, evaluation and the viewer drift apart fails here instead of in review.
@@ -18,9 +22,10 @@ LAYERS = {
     "model.lm": 2,
     "model.config": 3,
     "model.assemble": 4,
-    "model.train": 5,
-    "model.eval": 5,
-    "app": 5,
+    "model.drive": 5,
+    "model.train": 6,
+    "model.eval": 6,
+    "app": 6,
 }
 
 

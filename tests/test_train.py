@@ -17,6 +17,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from model.assemble import load_detector
 from model.bev.planner import Command, driving_command, future_waypoints
 from model.config import ConfigError, apply_overrides, config_to_dict
 from model.data.geometry import make_transform, rot_z
@@ -368,3 +369,30 @@ def test_a_finished_out_is_not_trained_over(split_dir, chain, capsys):
     assert "holds a finished artifact" in capsys.readouterr().err
     after = weights(chain["detect"])
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_snapshots_outlive_the_resumable_state_and_load_as_artifacts(split_dir, tmp_path):
+    config = write_config(
+        tmp_path / "c.json",
+        {"detect": {"loop": {"checkpoint_every": 2, "snapshot_every": 2}}},
+    )
+    out = tmp_path / "run"
+    assert train("detect", split_dir, out, "--config", str(config), "--steps", "5") == 0
+    assert not (out / STATE_DIR).exists()  # the resumable state is gone once the stage ends ...
+    snaps = sorted((out / "snapshots").iterdir())
+    assert [p.name for p in snaps] == ["step-00000002", "step-00000004"]  # ... the snapshots stay
+    for step, snap in zip((2, 4), snaps, strict=True):
+        info = read_checkpoint_info(snap)
+        assert info.config["snapshot"]["step"] == step and info.config["snapshot"]["train_s"] > 0
+        detector = load_detector(snap)  # a whole artifact: the model config travels with it
+        assert detector.model == load_detector(out).model
+    early, final = load_file(snaps[0] / "model.safetensors"), weights(out)
+    assert set(early) == set(final)
+    assert any(not torch.equal(early[k], final[k]) for k in final)  # three more steps moved the weights
+
+
+def test_snapshot_every_must_be_a_multiple_of_checkpoint_every(tmp_path):
+    with pytest.raises(ConfigError, match="snapshot_every"):
+        apply_overrides(
+            TrainConfig(), {"detect": {"loop": {"checkpoint_every": 4, "snapshot_every": 6}}}, "t"
+        )

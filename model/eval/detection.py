@@ -28,9 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.assemble import DetectorModel, load_detector
+from model.assemble import DetectorModel, ModelLoadError, load_detector
 from model.bev.detection import DetectedBox, DetectionHead, decode
 from model.bev.history import FrozenBev
+from model.config import ConfigError
 from model.data.atomic import atomic_write_text
 from model.data.geometry import is_moving, yaw_to_quat
 from model.data.sample import DETECTION_CLASSES, DataError, Sample
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             detector = load_detector(args.checkpoint)
             results = detect_split(detector.head, detector_bev(detector, split), split)
         scores = score_split(split, results, args.out)
-    except (CheckpointError, DataError, DevkitError, OSError) as e:
+    except (CheckpointError, ConfigError, DataError, DevkitError, ModelLoadError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(scores.to_json(), indent=2))

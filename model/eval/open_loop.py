@@ -24,7 +24,7 @@ from model.bev.planner import plan_targets
 from model.data.geometry import invert_transform
 from model.data.sample import Box3D
 from model.data.split import SplitItem, TrainSplit, spread
-from model.eval.planning import (
+from model.drive.planning import (
     L2Report,
     OrientedBoxes,
     collision_rates,

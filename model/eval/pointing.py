@@ -1,10 +1,11 @@
 """Where an answer looked, scored: the pointing game and the statistics that tell a question-specific
 map from a position prior.
 
-For an existence question ("Are there cars to the front left of the ego car?") the map is the one the
-viewer shows by default (mean captured attention over all layers and heads, attention sinks masked, on
-the LLM's BEV token grid), and the objects it should point at are the annotations the question's
-truth is computed from (``existence.matching_objects``: its class, status and view sector).
+For an existence question ("Are there cars to the front left of the ego car?") each of the four maps
+(``attribution.MapMethod``) of the model's answer is scored, carried back from the LLM's token grid to
+the BEV grid (``TokenDownsampler.carry_back``), against the annotations the question's truth is
+computed from (``existence.matching_objects``: its class, status and view sector). The method that
+points best is the viewer's default (:func:`best_method`).
 
 - **Pointing game** (Zhang et al., "Top-down Neural Attention by Excitation Backprop"; TorchRay's
   ``pointing_game`` is the reference): on the questions whose true answer is Yes, a hit is when the
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.data.geometry import BevGrid
+from model.lm.attribution import MapMethod
 
 POINTING_TOLERANCE_M = 4.0
 OPPOSITE_VIEW = {
@@ -138,3 +140,14 @@ def pointing_scores(
         opposite_correlations=tuple(correlations),
         tolerance_m=tolerance_m,
     )
+
+
+def best_method(scores: dict[str, dict[MapMethod, PointingScores]], judge: str = "distilled") -> MapMethod:
+    """The map method with the highest pointing hit rate for ``judge`` (else the first model scored);
+    ties and unmeasured rates keep ``MapMethod``'s order, so mean attention wins when nothing points."""
+    by_method = scores.get(judge) or next(iter(scores.values()), {})
+    rated = [(m, by_method[m].hit_rate) for m in MapMethod if m in by_method]
+    rated = [(m, r) for m, r in rated if math.isfinite(r)]
+    if not rated:
+        return MapMethod.MEAN
+    return max(rated, key=lambda mr: mr[1])[0]  # max keeps the first of equal rates

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import hashlib
+import math
 import random
 import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -54,7 +55,7 @@ from model.eval.baselines import (
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.existence import ExistenceQuestion, parse_existence_question
 from model.eval.language import challenge_test_file
-from model.lm.attribution import raw_attention
+from model.lm.attribution import MapMethod, answer_map, faithfulness
 
 T = TypeVar("T")
 
@@ -330,22 +331,53 @@ def parsed_answers(texts: Sequence[str]) -> list[bool | None]:
     return [parse_yes_no(t) for t in texts]
 
 
-@torch.no_grad()
-def answer_maps(vm: LoadedBevLm, store: BevStore, queries: Sequence[Query]) -> dict[Query, np.ndarray]:
-    """The map the viewer shows by default for each query's greedy answer: mean captured attention over
-    all layers and heads, attention sinks masked (``attribution.raw_attention``), on the token grid.
+@dataclass(frozen=True)
+class AnswerMaps:
+    """Per map method, each query's map on the BEV grid and the faithfulness of its token-grid map."""
+
+    maps: dict[MapMethod, dict[Query, np.ndarray]]  # (rows, cols) on the model's BEV grid
+    faithfulness: dict[MapMethod, dict[Query, float]]  # ``attribution.faithfulness`` score
+
+
+@torch.no_grad()  # relevancy turns gradients back on for its own pass
+def answer_maps(
+    vm: LoadedBevLm,
+    store: BevStore,
+    queries: Sequence[Query],
+    methods: Sequence[MapMethod] = tuple(MapMethod),
+) -> AnswerMaps:
+    """Each method's map of each query's greedy answer (``attribution.answer_map`` at its defaults),
+    carried back from the token grid to the BEV grid (``TokenDownsampler.carry_back``), and the
+    knock-out faithfulness of the token-grid map (the cells the LLM read).
 
     A pass of its own, after ``answer_queries``: capturing attention must not touch the scored answers."""
+    if vm.model.downsampler is None:
+        raise ValueError(f"{vm.name} reads image tokens: its maps are not on the BEV grid")
     by_sample: dict[str, list[Query]] = {}
     for query in dict.fromkeys(queries):
         by_sample.setdefault(query.sample_token, []).append(query)
-    maps: dict[Query, np.ndarray] = {}
+    maps: dict[MapMethod, dict[Query, np.ndarray]] = {m: {} for m in methods}
+    faithful: dict[MapMethod, dict[Query, float]] = {m: {} for m in methods}
+    empty = np.zeros((vm.bev_grid.rows, vm.bev_grid.cols), dtype=np.float32)
     for token, asked in by_sample.items():
-        prefix = vm.model.prefill(vm.model.tokens(store.bev(vm, token)))
+        bev = store.bev(vm, token)
+        bev_tokens = vm.model.tokens(bev)
+        weights = vm.model.downsampler.cell_weights(bev)  # (rows, cols)
+        prefix = vm.model.prefill(bev_tokens)
         for query in asked:
-            reply = vm.model.answer(prefix, query.question, max_new_tokens=query.max_new_tokens)
-            maps[query] = raw_attention(reply).whole.numpy()  # (rows, cols)
-    return maps
+            reply = vm.model.answer(
+                prefix, query.question, max_new_tokens=query.max_new_tokens, capture_attention=True
+            )
+            for method in methods:
+                if not reply.token_ids:  # an empty answer has no map: an all-zero one scores as a miss
+                    maps[method][query], faithful[method][query] = empty, math.nan
+                    continue
+                token_map = answer_map(method, vm.model, bev_tokens, query.question, reply).whole
+                maps[method][query] = vm.model.downsampler.carry_back(token_map, weights).numpy()
+                faithful[method][query] = faithfulness(
+                    vm.model, bev_tokens, query.question, reply.token_ids, token_map
+                ).score
+    return AnswerMaps(maps, faithful)
 
 
 # ---------------------------------------------------------------------------------------------

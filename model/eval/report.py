@@ -18,10 +18,10 @@ from typing import Any
 
 from model.data.drivelm import iter_qa
 from model.data.sample import DETECTION_CLASSES
+from model.drive.planning import HORIZONS_S, SCENARIO_TYPES, MeanStd
 from model.eval import plots
 from model.eval.claims import all_claims, noise_summary, verdict
 from model.eval.options import HEADLINE_MODELS, QA_MODELS, Caps, EvalOptions
-from model.eval.planning import HORIZONS_S, SCENARIO_TYPES, MeanStd
 from model.eval.pointing import POINTING_TOLERANCE_M
 from model.eval.rows import (
     DOWNSAMPLING,
@@ -154,36 +154,45 @@ def build_tables(s: Sections, options: EvalOptions) -> dict[str, str]:
 
 
 def pointing_table(s: Sections) -> str:
-    """Where the answers looked: the pointing game, the sector mass ratio and opposite-sector maps."""
-    headers = ["model", "pointing hit", "random cell of the sector", "Yes questions", "sector mass ratio"]
-    headers += ["opposite-sector correlation"]
+    """Where the answers looked: per model and map method, the pointing game, the sector mass ratio
+    and opposite-sector maps."""
+    headers = ["model", "map", "pointing hit", "random cell of the sector", "Yes questions"]
+    headers += ["sector mass ratio", "opposite-sector correlation", "faithful (correct answers)"]
     cells = []
     for name in HEADLINE_MODELS:
-        x = s.pointing.scores.get(name)
-        if x is None:
-            cells.append([name, s.pointing.missing.get(name, "not run"), "", "", "", ""])
+        by_method = s.pointing.scores.get(name)
+        if by_method is None:
+            cells.append([name, "", s.pointing.missing.get(name, "not run"), "", "", "", "", ""])
             continue
-        cells.append(
-            [
-                name,
-                _pct(x.hit_rate),
-                _pct(x.random_rate),
-                str(len(x.hits)),
-                _fixed(x.median_mass_ratio),
-                f"{_fixed(x.median_opposite_correlation)} ({len(x.opposite_correlations)} pairs)",
-            ]
-        )
+        for method, x in by_method.items():
+            label = method.value + (" (default)" if method is s.pointing.default_method else "")
+            cells.append(
+                [
+                    name,
+                    label,
+                    _pct(x.hit_rate),
+                    _pct(x.random_rate),
+                    str(len(x.hits)),
+                    _fixed(x.median_mass_ratio),
+                    f"{_fixed(x.median_opposite_correlation)} ({len(x.opposite_correlations)} pairs)",
+                    _pct(s.pointing.faithful_share.get(name, {}).get(method, math.nan)),
+                ]
+            )
     notes = [
-        f"The map of each existence answer is the viewer's default (mean attention over all layers and "
-        f"heads, sinks masked) on the LLM's token grid. Pointing game: on the Yes questions, a hit when "
-        f"the most-attended cell's centre lies within {POINTING_TOLERANCE_M:g} m of an object the "
-        "question is about (its class, status and sector); the random column is a uniform cell of the "
-        "asked sector. On 10 m cells a map on the right cell can still miss an object 5 m from its "
-        "centre.",
+        "Each existence answer's four maps (mean attention over all layers and heads with sinks masked, "
+        "rollout, relevancy, token activation map) are carried back from the LLM's token grid to the "
+        "BEV grid through the downsampler (max pool: to the cells whose features each token took). "
+        f"Pointing game: on the Yes questions, a hit when the most-attended cell's centre lies within "
+        f"{POINTING_TOLERANCE_M:g} m of an object the question is about (its class, status and "
+        "sector); the random column is a uniform cell of the asked sector. The default map (the "
+        "viewer's) is the method with the distilled model's highest hit rate.",
         "Sector mass ratio: the median over the existence questions of the map's share in the asked "
         "sector over the sector's share of the grid (1: no preference). Opposite-sector correlation: the "
         "median Pearson correlation of one class's maps asked about opposite sectors of one key frame "
-        "(near 1: the map is a position prior, not the question's).",
+        "(near 1: the map is a position prior, not the question's). Faithful: the share of the "
+        "correctly answered existence questions whose token-grid map has a knock-out faithfulness "
+        "score above 0 (its top 10 % of tokens, replaced by their mean, cost log p(answer) more than "
+        "random tokens do).",
     ]
     return (
         "### Where the answers looked (pointing game)\n\n"

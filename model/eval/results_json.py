@@ -12,12 +12,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from model.data.drivelm import iter_qa
+from model.drive.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
 from model.eval.claims import all_claims, verdict
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.language import DriveLMScores, LanguageScores
 from model.eval.metrics import BinaryScores, ExistenceReport
 from model.eval.options import EvalOptions
-from model.eval.planning import HORIZONS_S, ClosedLoopRun, L2Report, MeanStd, NcapOverSeeds
 from model.eval.pointing import POINTING_TOLERANCE_M, PointingScores
 from model.eval.rows import existence_frames
 from model.eval.sections import ModelFacts, Sections
@@ -208,6 +208,7 @@ def settings_json(options: EvalOptions) -> dict:
 NO_YES_TARGETS = "no question with a Yes answer and a matching object"
 EMPTY_MAPS = "empty maps"
 NO_OPPOSITE_PAIRS = "no key frame asks one class about opposite sectors"
+NO_CORRECT_ANSWERS = "no correctly answered existence question"
 
 
 def pointing_json(scores: PointingScores) -> dict:
@@ -250,11 +251,10 @@ def headline_json(s: Sections) -> dict:
                 mine = [100.0 * c for c in correct["distilled"]]
                 theirs = [100.0 * c for c in correct[other]]
                 cis[other]["distilled"] = list(paired_difference_ci(mine, theirs, units=frames))
-    det, pointing = s.detection.scores, s.pointing.scores
+    det, pointing = s.detection.scores, s.pointing.default_scores()
     hit = {n: x.hit_rate for n, x in pointing.items()}
     if "distilled" in pointing:
         hit["random"] = pointing["distilled"].random_rate  # the same questions for every model
-    not_yet = "not measured yet: the knock-out faithfulness of every answer is not part of the run"
     return {
         "existence_avg": avg,
         "existence_yes_recall": recall,
@@ -263,7 +263,15 @@ def headline_json(s: Sections) -> dict:
         "detection_map": {n: x.mean_ap for n, x in det.items()},
         "detection_nds": {n: x.nd_score for n, x in det.items()},
         "pointing_hit": numbers(hit, {n: NO_YES_TARGETS for n in hit}),
-        "faithful_share": None,
+        "pointing_method": s.pointing.default_method.value,
+        "faithful_share": numbers(
+            {
+                n: by[s.pointing.default_method]
+                for n, by in s.pointing.faithful_share.items()
+                if s.pointing.default_method in by
+            },
+            {n: NO_CORRECT_ANSWERS for n in s.pointing.faithful_share},
+        ),
         "sector_mass_ratio": numbers(
             {n: x.median_mass_ratio for n, x in pointing.items()}, {n: EMPTY_MAPS for n in pointing}
         ),
@@ -273,7 +281,6 @@ def headline_json(s: Sections) -> dict:
         ),
         "train_wall_s": None,
         "null_reasons": {
-            "faithful_share": not_yet,
             "train_wall_s": "the shipped checkpoints' training did not record its pipeline wall time",
         },
         "notes": "existence in %, intervals of the paired difference in points, resampling key frames",
@@ -340,7 +347,16 @@ def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> 
         },
         "pointing": {
             "tolerance_m": POINTING_TOLERANCE_M,
-            "models": {n: pointing_json(x) for n, x in s.pointing.scores.items()},
+            "default_method": s.pointing.default_method.value,
+            "map_grid": "the BEV grid (maps carried back from the token grid through the downsampler)",
+            "models": {
+                n: {m.value: pointing_json(x) for m, x in by_method.items()}
+                for n, by_method in s.pointing.scores.items()
+            },
+            "faithful_share": {
+                n: numbers({m.value: v for m, v in by.items()}, {m.value: NO_CORRECT_ANSWERS for m in by})
+                for n, by in s.pointing.faithful_share.items()
+            },
             "not_run": s.pointing.missing,
         },
         "detection": {

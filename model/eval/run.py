@@ -8,7 +8,7 @@ One plain function per table section, in this order:
    (open-ended answers, the downsampling table's language columns), ``drivelm_section`` (DriveLM's own
    accuracy and match on its challenge test file), ``ego3d_section`` (Table 3), from those answers.
 3. ``open_loop_section`` and ``closed_loop_section`` (Table 4, the VQA-subset table), through
-   ``model.eval.open_loop`` and ``model.eval.closed_loop``.
+   ``model.eval.open_loop`` and ``model.drive.closed_loop``.
 4. ``report.build_tables``, ``results_json.results_json``, ``report.write_plots``, ``report.readme``
    (on the rows of ``rows`` and the claims of ``claims``); ``write_results`` puts them in a temporary
    folder and renames it to ``--out`` only when everything is written.
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import subprocess
@@ -44,12 +45,13 @@ from model.config import ModelConfig
 from model.data.atomic import staging_dir, swap_dir
 from model.data.drivelm import DriveLMFile, iter_qa, load_drivelm, save_drivelm
 from model.data.ego3d import Ego3DItem, load_ego3d
-from model.data.geometry import BevGrid, ViewSectors
+from model.data.geometry import ViewSectors
 from model.data.split import TrainSplit, spread
 from model.data.world.generate import default_config, generate_split, split_exists
 from model.data.world.questions import frame_objects, view_sectors
+from model.drive.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+from model.drive.planning import summarize_over_seeds
 from model.eval.baselines import ProbeConfig
-from model.eval.closed_loop import ClosedLoopConfig, evaluate_closed_loop
 from model.eval.detection import (
     SPLIT_NAME,
     DevkitError,
@@ -72,8 +74,7 @@ from model.eval.language import (
 from model.eval.metrics import ExistenceReport, existence_report
 from model.eval.open_loop import evaluate_open_loop
 from model.eval.options import FULL_QA_MODELS, HEADLINE_MODELS, PLAN_MODELS, QA_MODELS, Caps, EvalOptions
-from model.eval.planning import summarize_over_seeds
-from model.eval.pointing import MappedQuestion, pointing_scores
+from model.eval.pointing import MappedQuestion, PointingScores, best_method, pointing_scores
 from model.eval.qa_eval import (
     AnswerBook,
     Baseline,
@@ -102,6 +103,7 @@ from model.eval.sections import (
     DetectionSection,
     DriveLMSection,
     Ego3DSection,
+    ExistenceMaps,
     ExistenceSection,
     LanguageSection,
     ModelFacts,
@@ -111,6 +113,7 @@ from model.eval.sections import (
     QaSelection,
     Sections,
 )
+from model.lm.attribution import MapMethod
 from model.lm.checkpoint import CONFIG_FILE, WEIGHTS_FILE, CheckpointError, read_checkpoint_info, to_jsonable
 from model.lm.llm import LoadedLlm, default_cache_dir, llm_spec_from_arg, load_llm
 
@@ -283,7 +286,7 @@ def run_qa(
     books: dict[str, AnswerBook] = {}
     facts: dict[str, ModelFacts] = {}
     detections: dict[str, dict[str, list[dict]]] = {}
-    maps: dict[str, tuple[BevGrid, list[np.ndarray]]] = {}
+    maps: dict[str, ExistenceMaps] = {}
     baselines: dict[Baseline, list[bool]] = {}
     fit = None
     for name in QA_MODELS:
@@ -326,8 +329,12 @@ def run_qa(
         if name in HEADLINE_MODELS and model.has_bev_tokens:
             start = time.perf_counter()
             existence = existence_queries(selection.existence, caps.yes_no_tokens)
-            by_query = answer_maps(model, store, existence)
-            maps[name] = (model.token_grid, [by_query[q] for q in existence])
+            found = answer_maps(model, store, existence)
+            maps[name] = ExistenceMaps(
+                model.bev_grid,
+                {m: [by_query[q] for q in existence] for m, by_query in found.maps.items()},
+                {m: [by_query[q] for q in existence] for m, by_query in found.faithfulness.items()},
+            )
             progress.timed(f"existence maps {name}", time.perf_counter() - start)
         if name in HEADLINE_MODELS and model.detection is not None and model.has_bev_tokens:
             start = time.perf_counter()
@@ -341,38 +348,50 @@ def run_qa(
     return QaResult(selection, books, facts, baselines, fit, missing, llm.name, detections, maps)
 
 
-def pointing_section(qa: QaResult, data: EvalData) -> PointingSection:
+def pointing_section(qa: QaResult, existence: ExistenceSection, data: EvalData) -> PointingSection:
     """The pointing game and the map statistics of each headline model on the selected existence
-    questions (``model.eval.pointing``), against the annotations each question's truth comes from."""
+    questions (``model.eval.pointing``), against the annotations each question's truth comes from;
+    and the share of its correct answers whose map is faithful."""
     questions = qa.selection.existence
     frames: dict[str, tuple[list, ViewSectors]] = {}
     for token in {q.sample_token for q in questions}:
         sample = data.val.sample(token)
         sectors = view_sectors(sample)
         frames[token] = (frame_objects(sample, sectors, {}), sectors)
-    scores, missing = {}, {}
+    scores: dict[str, dict[MapMethod, PointingScores]] = {}
+    faithful: dict[str, dict[MapMethod, float]] = {}
+    missing = {}
     for name in HEADLINE_MODELS:
         if name not in qa.existence_maps:
             missing[name] = qa.missing.get(name, "not run: no BEV-token maps")
             continue
-        grid, heats = qa.existence_maps[name]
-        mapped = []
-        for q, heat in zip(questions, heats, strict=True):
+        found = qa.existence_maps[name]
+        correct = existence.correct.get(name, [False] * len(questions))
+        # Each question's sector cells and matching objects, once for all four methods' maps.
+        asked = []
+        for q in questions:
             objects, sectors = frames[q.sample_token]
             targets = [o.xy for o in matching_objects(q.query, objects)]
-            mapped.append(
-                MappedQuestion(
-                    q.sample_token,
-                    q.query.cls,
-                    q.query.view,
-                    q.answer,
-                    heat,
-                    sectors.sector_mask(grid, q.query.view),
+            asked.append(
+                (
+                    sectors.sector_mask(found.grid, q.query.view),
                     np.array(targets, dtype=np.float64).reshape(-1, 2),
                 )
             )
-        scores[name] = pointing_scores(mapped, grid)
-    return PointingSection(scores, missing)
+        scores[name], faithful[name] = {}, {}
+        for method, heats in found.maps.items():
+            mapped = [
+                MappedQuestion(q.sample_token, q.query.cls, q.query.view, q.answer, heat, sector, targets)
+                for q, heat, (sector, targets) in zip(questions, heats, asked, strict=True)
+            ]
+            scores[name][method] = pointing_scores(mapped, found.grid)
+            kept = [
+                f
+                for f, ok in zip(found.faithfulness[method], correct, strict=True)
+                if ok and math.isfinite(f)
+            ]
+            faithful[name][method] = sum(f > 0 for f in kept) / len(kept) if kept else math.nan
+    return PointingSection(scores, missing, best_method(scores), faithful)
 
 
 def detection_section(qa: QaResult, data: EvalData, progress: Progress) -> DetectionSection:
@@ -682,7 +701,7 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
     drivelm = drivelm_section(qa, options.caps, progress)
     ego3d = ego3d_section(qa, options.caps)
     detection = detection_section(qa, data, progress)
-    pointing = pointing_section(qa, data)
+    pointing = pointing_section(qa, existence, data)
     sections = Sections(
         qa=qa,
         existence=existence,

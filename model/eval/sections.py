@@ -15,13 +15,13 @@ import numpy as np
 from model.data.drivelm import DriveLMFile
 from model.data.ego3d import Ego3DItem
 from model.data.geometry import BevGrid
+from model.drive.planning import ClosedLoopRun, L2Report, NcapOverSeeds
 from model.eval.detection import DetectionScores
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.existence import ExistenceQuestion, ExistenceSet
 from model.eval.language import DriveLMPrediction, DriveLMScores, LanguageScores
 from model.eval.metrics import ExistenceReport
 from model.eval.options import Caps
-from model.eval.planning import ClosedLoopRun, L2Report, NcapOverSeeds
 from model.eval.pointing import PointingScores
 from model.eval.qa_eval import (
     AnswerBook,
@@ -35,6 +35,7 @@ from model.eval.qa_eval import (
     existence_queries,
     open_queries,
 )
+from model.lm.attribution import MapMethod
 
 # ---------------------------------------------------------------------------------------------
 # 1. The QA pass
@@ -68,6 +69,15 @@ class ModelFacts:
     llm: str
 
 
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
+class ExistenceMaps:
+    """One model's maps of the selected existence questions' answers, in question order."""
+
+    grid: BevGrid  # the maps' grid (the model's BEV grid)
+    maps: dict[MapMethod, list[np.ndarray]]  # (rows, cols) per question
+    faithfulness: dict[MapMethod, list[float]]  # knock-out score per question (NaN: empty answer)
+
+
 @dataclass(frozen=True, eq=False)
 class QaResult:
     selection: QaSelection
@@ -79,9 +89,8 @@ class QaResult:
     llm_name: str
     # HEADLINE_MODELS -> sample token -> nuScenes submission boxes, on every val key frame
     detections: dict[str, dict[str, list[dict]]] = field(default_factory=dict)
-    # HEADLINE_MODELS -> (the token grid, the default map (rows, cols) of each selected existence
-    # question's answer, in question order)
-    existence_maps: dict[str, tuple[BevGrid, list[np.ndarray]]] = field(default_factory=dict)
+    # HEADLINE_MODELS -> the maps of the selected existence questions' answers
+    existence_maps: dict[str, ExistenceMaps] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -133,8 +142,16 @@ class DetectionSection:
 class PointingSection:
     """Where the headline models' answers looked, on the existence questions (``model.eval.pointing``)."""
 
-    scores: dict[str, PointingScores]  # model -> scores
+    scores: dict[str, dict[MapMethod, PointingScores]]  # model -> map method -> scores
     missing: dict[str, str]
+    default_method: MapMethod = MapMethod.MEAN  # the best-pointing method: the viewer's default
+    # model -> map method -> share of the correctly answered existence questions whose map has a
+    # faithfulness score > 0 (knocking out its top cells costs the answer more than random cells)
+    faithful_share: dict[str, dict[MapMethod, float]] = field(default_factory=dict)
+
+    def default_scores(self) -> dict[str, PointingScores]:
+        """model -> the scores of the default method's maps."""
+        return {n: by[self.default_method] for n, by in self.scores.items() if self.default_method in by}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from model.drive.planning import HORIZONS_S, L2Report, NcapOverSeeds
 from model.eval.ego3d_eval import Ego3DScores
 from model.eval.language import DriveLMScores, LanguageScores
 from model.eval.metrics import ExistenceReport
-from model.eval.planning import HORIZONS_S, L2Report, NcapOverSeeds
 
 Values = Mapping[str, float]
 

@@ -6,6 +6,11 @@
   text, question and earlier answer tokens included), then sliced to the BEV tokens.
 - :func:`relevancy`: gradient-weighted relevancy (Chefer et al. 2021, "Generic Attention-model
   Explainability"): per layer the head-mean of (dA ⊙ A)^+, accumulated as R <- R + Ā R.
+- :func:`token_activation_map`: Token Activation Map (Li et al., ICCV 2025): each BEV token's last
+  hidden state read through the LM head for the answer token, minus the interference that the earlier
+  context tokens' own maps explain (estimated causal inference), then a rank Gaussian filter. No
+  gradients, and no attention: the attention sink that puts raw attention's peak on the first token
+  does not enter it.
 - :func:`faithfulness`: the drop in log p(answer) when the top-k % cells of a map are knocked out,
   against knocking out as many random cells.
 
@@ -175,6 +180,118 @@ def relevancy(
 
 
 # ---------------------------------------------------------------------------------------------
+# Token activation map
+
+
+def rank_gaussian_filter(heat: torch.Tensor, kernel: int = 3) -> torch.Tensor:
+    """TAM's denoising filter on (h, w) >= 0: each cell becomes a Gaussian-weighted mean of its sorted
+    ``kernel`` x ``kernel`` window, centred on the window's median rank, with a width equal to the
+    window's coefficient of variation. A lone spike (noise) sits at the top rank and gets little
+    weight; a coherent blob keeps its level. Windows whose mean is 0 stay 0."""
+    if kernel % 2 != 1:
+        raise ValueError(f"kernel must be odd, got {kernel}")
+    h, w = heat.shape
+    pad = kernel // 2
+    # reflect needs a side longer than the pad; replicate covers the 1-cell maps of tiny models
+    mode = "reflect" if min(h, w) > pad else "replicate"
+    padded = torch.nn.functional.pad(heat.float()[None, None], (pad, pad, pad, pad), mode=mode)
+    windows = torch.nn.functional.unfold(padded, kernel).transpose(1, 2)[0]  # (h*w, k*k)
+    ranked = windows.sort(dim=-1).values
+    mean = ranked.mean(-1, keepdim=True)  # (h*w, 1)
+    sigma = (ranked.std(-1, unbiased=False, keepdim=True) / mean.clamp_min(1e-12)).clamp_min(1e-6)
+    offset = torch.arange(kernel * kernel, dtype=torch.float32) - (kernel * kernel) // 2  # (k*k,)
+    weights = torch.exp(-(offset**2) / (2 * sigma**2))
+    weights = weights / weights.sum(-1, keepdim=True)
+    value = (ranked * weights).sum(-1)
+    return torch.where(mean[:, 0] > 0, value, torch.zeros_like(value)).reshape(h, w)
+
+
+def _remove_interference(target: torch.Tensor, context: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """TAM's estimated causal inference: ``target`` (N,) minus the least-squares multiple of the
+    context maps' (J, N) mean weighted by ``weights`` (J,) >= 0, clipped at 0."""
+    if len(context) == 0 or float(weights.sum()) <= 0:
+        return target
+    interference = (context * (weights / weights.sum())[:, None]).sum(0)  # (N,)
+    denom = float((interference * interference).sum())
+    scale = float((target * interference).sum()) / denom if denom > 0 else 0.0
+    return (target - scale * interference).clamp_min(0.0)
+
+
+def token_activation_map(
+    model: BevLM, bev_tokens: torch.Tensor, question: str, answer: Answer
+) -> AttributionMap:
+    """TAM for each answer token; the whole-answer map is the mean of the (filtered) token maps.
+
+    For answer token t with id y_t: A_t[i] = max(0, logit of y_t read from BEV token i's last hidden
+    state). Its context is the question's words and the earlier answer tokens j < t (those with an id
+    other than y_t): each has its own map A_j (for its own id), weighted by how strongly its position
+    activates y_t. ``_remove_interference`` subtracts what that weighted context explains, and
+    ``rank_gaussian_filter`` removes isolated spikes. ``whole_bev_share``: the BEV tokens' share of the
+    positive y_t activation over the BEV tokens and the context."""
+    if not answer.token_ids:
+        raise ValueError("no answer tokens to explain")
+    h, w = model.token_grid
+    with torch.no_grad():
+        scored = model.score_answer(bev_tokens, question, answer.token_ids, output_hidden=True)
+        hidden = scored.hidden[0].float()  # (L, hidden)
+        head = model.llm.get_output_embeddings().weight.float()  # (V, hidden)
+        ids = list(scored.sequence_ids)
+        first = int(scored.query_positions[0]) + 1  # sequence index of the first answer token
+        q_span = scored.question_slice or slice(0, 0)
+        context_pos = list(range(q_span.start, q_span.stop))
+        context_pos += list(range(first, first + len(answer.token_ids)))  # answer tokens, in order
+        context_ids = [ids[p] for p in context_pos]
+        classes = torch.tensor(sorted(set(context_ids) | set(answer.token_ids)))
+        column = {int(c): k for k, c in enumerate(classes)}
+        logits = (hidden @ head[classes].T).clamp_min(0.0)  # (L, K): positive class activations
+        bev_maps = logits[scored.bev_slice]  # (N, K)
+        n_question = len(context_pos) - len(answer.token_ids)
+        maps, shares = [], []
+        for t, y in enumerate(answer.token_ids):
+            own = bev_maps[:, column[y]]  # (N,)
+            earlier = [j for j in range(n_question + t) if context_ids[j] != y]
+            ctx_maps = (
+                torch.stack([bev_maps[:, column[context_ids[j]]] for j in earlier]) if earlier else own[:0]
+            )
+            ctx_weights = logits[[context_pos[j] for j in earlier], column[y]] if earlier else own[:0]
+            cleaned = _remove_interference(own, ctx_maps.reshape(-1, own.shape[0]), ctx_weights)
+            maps.append(rank_gaussian_filter(cleaned.reshape(h, w)))
+            total = float(own.sum() + ctx_weights.sum())
+            shares.append(float(own.sum()) / total if total > 0 else 0.0)
+    per_token = _scale(torch.stack(maps))  # (T, h, w)
+    return AttributionMap(
+        whole=_scale(per_token.mean(0)),
+        whole_bev_share=float(sum(shares) / len(shares)),
+        per_token=per_token,
+        per_token_bev_share=torch.tensor(shares),
+        masked=torch.zeros(h, w, dtype=torch.bool),
+    )
+
+
+class MapMethod(enum.Enum):
+    """The four where-it-looked maps."""
+
+    MEAN = "mean"  # captured attention, mean over a layer range and all heads, sinks masked
+    ROLLOUT = "rollout"  # attention rollout through all layers
+    RELEVANCY = "relevancy"  # gradient-weighted relevancy (Chefer et al.)
+    TAM = "tam"  # token activation map (Li et al.)
+
+
+def answer_map(
+    method: MapMethod, model: BevLM, bev_tokens: torch.Tensor, question: str, answer: Answer
+) -> AttributionMap:
+    """``method``'s map of ``answer`` at its defaults (mean attention: all layers; ``answer`` must have
+    been generated with ``capture_attention``)."""
+    if method is MapMethod.MEAN:
+        return raw_attention(answer)
+    if method is MapMethod.ROLLOUT:
+        return rollout(model, bev_tokens, question, answer)
+    if method is MapMethod.RELEVANCY:
+        return relevancy(model, bev_tokens, question, answer)
+    return token_activation_map(model, bev_tokens, question, answer)
+
+
+# ---------------------------------------------------------------------------------------------
 # Faithfulness
 
 
@@ -243,3 +360,71 @@ def faithfulness(
         num_knocked_out=k,
         knockout=knockout,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory, estimated from the model's sizes before anything runs (the viewer refuses a request over its cap)
+
+
+@dataclass(frozen=True)
+class LlmSizes:
+    layers: int
+    heads: int
+    hidden: int
+    intermediate: int  # the MLP's width
+    element_bytes: int  # of the LLM's activations (attention weights are float32 whatever the dtype)
+
+    @classmethod
+    def of(cls, model: BevLM) -> LlmSizes:
+        text = model.llm.config.get_text_config()
+        return cls(
+            layers=int(text.num_hidden_layers),
+            heads=int(text.num_attention_heads),
+            hidden=int(text.hidden_size),
+            intermediate=int(getattr(text, "intermediate_size", 4 * text.hidden_size)),
+            element_bytes=next(model.llm.parameters()).element_size(),
+        )
+
+
+def scored_length(model: BevLM, question: str, answer_tokens: int) -> int:
+    """Tokens of the teacher-forced sequence that rollout, relevancy and faithfulness run: prompt, BEV
+    tokens, question, answer."""
+    return len(model.prefix_ids) + len(model.question_ids(question)) + answer_tokens
+
+
+def rollout_bytes(sizes: LlmSizes, length: int) -> int:
+    """:func:`rollout`: every layer's (heads, L, L) float32 attention is kept for the product, plus the
+    layer being computed (scores, masked scores, softmax, activations). Measured on SmolLM2 at 688
+    tokens: 549 MB, against 553 MB here."""
+    square = sizes.heads * length * length * 4
+    layer = length * (3 * sizes.intermediate + 4 * sizes.hidden) * sizes.element_bytes
+    return sizes.layers * square + 3 * square + layer
+
+
+def relevancy_bytes(sizes: LlmSizes, length: int) -> int:
+    """:func:`relevancy`: every layer's attention twice (kept for the backward pass, and its gradient),
+    each layer's head-mean product, the activations autograd keeps for the input gradient (three
+    MLP-wide and four hidden-wide tensors per layer) and the layer being computed. Per-token passes
+    reuse the one graph: no higher peak. Measured on SmolLM2 at 688 tokens: 1,570 MB, against 1,620 MB
+    here."""
+    square = sizes.heads * length * length * 4
+    head_means = sizes.layers * length * length * 4
+    activations = sizes.layers * length * (3 * sizes.intermediate + 4 * sizes.hidden) * sizes.element_bytes
+    return 2 * sizes.layers * square + head_means + activations + 3 * square
+
+
+def faithfulness_bytes(sizes: LlmSizes, length: int, random_draws: int = 4) -> int:
+    """:func:`faithfulness`: one batch of 2 + ``random_draws`` forwards without gradients; per layer the
+    batch's attention scores (when the kernel materialises them) and its activations."""
+    batch = 2 + random_draws
+    scores = 2 * batch * sizes.heads * length * length * 4
+    activations = batch * length * (3 * sizes.intermediate + 4 * sizes.hidden) * sizes.element_bytes
+    return scores + activations
+
+
+def tam_bytes(sizes: LlmSizes, length: int) -> int:
+    """:func:`token_activation_map`: one forward without gradients (one layer's attention scores when
+    the kernel materialises them, its activations) and the last hidden state it keeps in float32."""
+    scores = 2 * sizes.heads * length * length * 4
+    activations = length * (3 * sizes.intermediate + 4 * sizes.hidden) * sizes.element_bytes
+    return scores + activations + length * sizes.hidden * 4

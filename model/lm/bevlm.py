@@ -230,6 +230,11 @@ class ScoredAnswer:
     attentions: tuple[torch.Tensor, ...] | None
     query_positions: torch.Tensor  # (T,) sequence index of the query that predicts each answer token
     bev_slice: slice  # sequence indices of the BEV tokens
+    # (B, L, hidden) the LLM's last hidden state (after its final norm, what the LM head reads); None
+    # unless requested
+    hidden: torch.Tensor | None = None
+    sequence_ids: tuple[int, ...] = ()  # (L,) the scored sequence's token ids (BEV placeholders included)
+    question_slice: slice | None = None  # sequence indices of the user's question text (no template)
 
 
 class BevMarkers(nn.Module):
@@ -656,11 +661,13 @@ class BevLM(nn.Module):
         question: str,
         answer_ids: Sequence[int],
         output_attentions: bool = False,
+        output_hidden: bool = False,
     ) -> ScoredAnswer:
         """Teacher-forced log p of ``answer_ids`` (e.g. ``Answer.token_ids``) after the prompt, for B
         variants of one sample's BEV tokens (B, N, hidden). Grad mode is the caller's (attribution
         differentiates through it). With ``output_attentions`` it runs eager attention and returns
-        every layer's full attention matrices."""
+        every layer's full attention matrices; with ``output_hidden``, the last hidden state at every
+        position (what token activation maps read through the LM head)."""
         if not answer_ids:
             raise ValueError("no answer tokens to score")
         B = bev_tokens.shape[0]
@@ -682,6 +689,12 @@ class BevLM(nn.Module):
             attentions=tuple(out.attentions) if output_attentions else None,
             query_positions=query_positions,
             bev_slice=self.bev_slice,
+            hidden=out.last_hidden_state if output_hidden else None,
+            sequence_ids=tuple(seq),
+            question_slice=slice(
+                len(self._prefix_ids) + len(self._encode_template(self._question_before)),
+                first - len(self._encode_template(self._question_after)),
+            ),
         )
 
 

@@ -77,6 +77,39 @@ class TokenDownsampler(nn.Module):
             return F.pixel_unshuffle(bev, self.factor)
         return self.conv(bev)
 
+    @torch.no_grad()
+    def cell_weights(self, bev: torch.Tensor) -> torch.Tensor:
+        """How each BEV cell shares its token's value when a token-grid map is carried back to the BEV
+        grid (:meth:`carry_back`), for one sample's BEV (1, C, H, W) -> (H, W) in [0, 1].
+
+        Max pool: in proportion to how many of the C channels' maxima each cell won, relative to its
+        window's top cell (a cell that won no channel told the LLM nothing; the top cell keeps the
+        token's value, so a map's peak stays in its peak token's window). The other downsamplers mix
+        all cells of a window: 1 everywhere."""
+        (H, W) = self.bev_hw
+        if tuple(bev.shape[-2:]) != (H, W) or bev.shape[0] != 1:
+            raise ValueError(f"cell_weights needs one {H}x{W} BEV, got {tuple(bev.shape)}")
+        if self.kind is not Downsample.MAX_POOL:
+            return torch.ones(H, W)
+        _, argmax = F.adaptive_max_pool2d(bev.float(), self.token_grid, return_indices=True)  # (1, C, h, w)
+        votes = torch.bincount(argmax.flatten().cpu(), minlength=H * W).float().reshape(1, 1, H, W)
+        # The window's top vote count, painted back over the window's cells (max pool, then nearest).
+        top = F.interpolate(F.adaptive_max_pool2d(votes, self.token_grid), size=(H, W), mode="nearest")
+        return (votes / top.clamp_min(1.0))[0, 0]
+
+    def carry_back(self, token_map: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """A map on the token grid (h, w) -> the BEV grid (H, W): each cell takes its token's value times
+        its :meth:`cell_weights`. The map gains the BEV grid's cells where the LLM read tokens of
+        several cells each."""
+        (H, W), (h, w) = self.bev_hw, self.token_grid
+        if tuple(token_map.shape) != (h, w) or tuple(weights.shape) != (H, W):
+            raise ValueError(
+                f"carry_back needs a {h}x{w} map and {H}x{W} cell weights, got {tuple(token_map.shape)} "
+                f"and {tuple(weights.shape)}"
+            )
+        spread = F.interpolate(token_map.float().cpu()[None, None], size=(H, W), mode="nearest")[0, 0]
+        return spread * weights
+
 
 class MlpProjector(nn.Module):
     """InternVL's projector: LayerNorm, Linear(in -> hidden), GELU, Linear(hidden -> hidden)."""

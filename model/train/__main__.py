@@ -140,7 +140,21 @@ def main(argv: list[str] | None = None) -> int:
             "init": None if args.init is None else str(args.init.resolve()),
         }
         started = time.time()
-        result = run_training(stage, loop, optim, args.out, config.seed, ctx, args.resume, run)
+
+        def snapshot(step: int) -> None:
+            """The artifact as it stands at ``step``, kept beside the run for a learning curve."""
+            where = {"step": step, "time": time.time(), "train_s": _train_seconds(args.out, args.stage)}
+            config_dict = {**config_to_dict(config), "snapshot": where}
+            export_artifact(
+                args.out / SNAPSHOT_DIR / f"step-{step:08d}",
+                stage.export_modules(),
+                config_dict,
+                stage.llm_ref,
+            )
+
+        result = run_training(
+            stage, loop, optim, args.out, config.seed, ctx, args.resume, run, on_snapshot=snapshot
+        )
         if result.interrupted:
             return 128 + (result.signum or signal.SIGINT)
         if ctx.is_main:
@@ -186,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(threads_before)
 
 
+# Where ``loop.snapshot_every`` puts the intermediate artifacts (``OUT/snapshots/step-N``).
+SNAPSHOT_DIR = "snapshots"
 SUMMARY_KEYS = ("stage", "steps", "samples_per_s", "train_s", "wall_s", "world_size", "val")
 
 

@@ -63,6 +63,10 @@ class LoopConfig:
     micro_batch: int = 1
     checkpoint_every: int = 50  # optimizer steps between resumable checkpoints
     keep_checkpoints: int = 2  # older ones are deleted once a newer one is complete
+    # Every N optimizer steps (a multiple of checkpoint_every), rank 0 also writes the stage's artifact
+    # as it stands to OUT/snapshots/step-N: a loadable checkpoint that outlives the run's resumable state
+    # (deleted when the stage ends), so a learning curve can be scored afterwards. None: no snapshots.
+    snapshot_every: int | None = None
     log_every: int = 1  # optimizer steps between metrics.jsonl records
 
     def __post_init__(self) -> None:
@@ -77,6 +81,13 @@ class LoopConfig:
             )
         if self.checkpoint_every < 1 or self.keep_checkpoints < 1 or self.log_every < 1:
             raise ConfigError("loop.checkpoint_every, keep_checkpoints and log_every must be >= 1")
+        if self.snapshot_every is not None and (
+            self.snapshot_every < 1 or self.snapshot_every % self.checkpoint_every
+        ):
+            raise ConfigError(
+                f"loop.snapshot_every={self.snapshot_every} must be a positive multiple of "
+                f"loop.checkpoint_every={self.checkpoint_every}"
+            )
 
 
 @dataclass(frozen=True)

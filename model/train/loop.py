@@ -31,7 +31,7 @@ import signal
 import sys
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -413,9 +413,11 @@ def run_training(
     ctx: DistContext,
     resume: bool,
     run: dict,
+    on_snapshot: Callable[[int], None] | None = None,
 ) -> TrainResult:
     """Train ``stage`` to its planned number of optimizer steps (or until a signal). Rank 0 writes
-    ``OUT/run.json``, checkpoints and ``OUT/metrics.jsonl``."""
+    ``OUT/run.json``, checkpoints and ``OUT/metrics.jsonl``, and calls ``on_snapshot(step)`` after the
+    checkpoints of every ``loop.snapshot_every`` steps but the last (the caller exports that one)."""
     out.mkdir(parents=True, exist_ok=True)
     steps = total_steps(stage.num_items, loop.epochs, loop.global_batch, loop.steps)
     if loop.global_batch % (ctx.world_size * loop.micro_batch):
@@ -539,6 +541,9 @@ def run_training(
                     )
             if done % loop.checkpoint_every == 0 or done == steps:
                 _save(out, done, modules, optimizer, names, loop, ctx, steps)
+                snapshot = loop.snapshot_every is not None and done % loop.snapshot_every == 0
+                if snapshot and done < steps and on_snapshot is not None and ctx.is_main:
+                    on_snapshot(done)
     progress.close()
     if interrupted:
         _save(out, done, modules, optimizer, names, loop, ctx, steps)

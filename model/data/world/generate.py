@@ -7,6 +7,7 @@ Layout of ``DIR`` after ``generate_split(DIR, "demo", ...)``::
     DIR/samples/LIDAR_TOP/<log>__LIDAR_TOP__<t>.pcd.bin
     DIR/drivelm_demo.json                      DriveLM-nuScenes v1_1 format
     DIR/ego3d_demo.json                        Ego3D-Bench format
+    DIR/world_demo.json                        the SplitConfig: the world is rebuilt from it (build_scene)
 
 Several splits can share one ``DIR`` (as nuScenes' v1.0-mini and v1.0-trainval share ``samples/``):
 log names carry the split, so file names never collide. Everything is first written to a hidden folder
@@ -17,6 +18,7 @@ describe exactly what is on disk. The same arguments give the same bytes.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import os
@@ -89,6 +91,24 @@ class SplitConfig:
     def vehicle(self) -> str:
         """The log's vehicle name; it starts every file name, so it carries the split."""
         return f"bevlm-{self.split}"
+
+
+def world_file(root: Path, split: str) -> Path:
+    """Where ``generate_split`` writes the split's :class:`SplitConfig` (``read_split_config``)."""
+    return Path(root) / f"world_{split}.json"
+
+
+def read_split_config(root: Path, split: str) -> SplitConfig | None:
+    """The config ``split`` under ``root`` was generated with; None when the split predates the file.
+    ``scene_seed``/``build_scene`` rebuild its scenes from it exactly (the same arguments, the same world)."""
+    path = world_file(root, split)
+    if not path.is_file():
+        return None
+    fields = json.loads(path.read_text(encoding="utf-8"))
+    try:
+        return SplitConfig(**fields)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: not a split config ({e})") from None
 
 
 def default_config(split: str, **overrides: object) -> SplitConfig:
@@ -314,6 +334,9 @@ def generate_split(
         simulated = _render_all(config, scenes, builder, staging, runner, progress)
         builder_dir = builder.write(staging)
         _write_questions(config, scenes, simulated, staging, progress)
+        # ``workers`` does not change the bytes: left out, so the file is the same for any worker count.
+        fields = {k: v for k, v in dataclasses.asdict(config).items() if k != "workers"}
+        world_file(staging, config.split).write_text(json.dumps(fields, indent=1), encoding="utf-8")
     except BaseException:
         runner.close()  # first: running workers still write into the staging folder
         shutil.rmtree(staging, ignore_errors=True)  # (a killed run's staging goes on the next run)
@@ -325,7 +348,7 @@ def generate_split(
         target = out / path.relative_to(staging)
         target.parent.mkdir(parents=True, exist_ok=True)
         os.replace(path, target)
-    for name in (f"drivelm_{config.split}.json", f"ego3d_{config.split}.json"):
+    for name in (f"drivelm_{config.split}.json", f"ego3d_{config.split}.json", f"world_{config.split}.json"):
         os.replace(staging / name, out / name)
     os.replace(builder_dir, out / config.version)
     shutil.rmtree(staging)
@@ -439,7 +462,7 @@ def remove_split(root: Path, split: str) -> None:
         os.replace(version_dir, trash)
     for rel in files:
         (root / rel).unlink(missing_ok=True)
-    for name in (f"drivelm_{split}.json", f"ego3d_{split}.json"):
+    for name in (f"drivelm_{split}.json", f"ego3d_{split}.json", f"world_{split}.json"):
         (root / name).unlink(missing_ok=True)
     shutil.rmtree(trash, ignore_errors=True)
 

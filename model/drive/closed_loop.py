@@ -60,7 +60,7 @@ from model.data.world.scenarios import (
     build_scenario,
 )
 from model.data.world.state import AgentState, WorldState
-from model.eval.planning import STANDING_STILL_M, ClosedLoopRun, impact_speed
+from model.drive.planning import STANDING_STILL_M, ClosedLoopRun, impact_speed
 
 SCENARIO_CLASSES: tuple[type, ...] = (StationaryObstacle, FrontalVehicle, SideCutIn)
 
@@ -425,7 +425,7 @@ def evaluate_closed_loop(
     checkpoint: Path, config: ClosedLoopConfig, progress: bool = False, device: torch.device | str = "cpu"
 ) -> list[ClosedLoopRun]:
     """Every run of the benchmark with ``checkpoint``'s encoder + planner driving; aggregate with
-    ``model.eval.planning.summarize_over_seeds``."""
+    ``model.drive.planning.summarize_over_seeds``."""
     driver = CheckpointDriver(load_planner(checkpoint, device), config.scale)
     # Every scene is built (a fraction of a second each) and checked before the first, slow, run.
     scenes = [build_scenario(scenario, seed) for scenario, seed in benchmark_scenarios(config)]

@@ -1,0 +1,179 @@
+"""Weight-only 4-bit linears for answering on the CPU: a frozen LLM's linear layers computed from 4-bit
+groups when a call carries few tokens (decoding), and from their dense weights otherwise.
+
+Decoding one token reads every weight of the LLM once, so its speed is set by the bytes of weight it
+reads: fp32 weights cost 4 bytes each, the 4-bit form 0.5 plus a bf16 scale and zero per group of
+:data:`GROUP_SIZE` (0.625 bytes a weight in all). The kernel is torch's own
+``aten._weight_int4pack_mm_for_cpu`` on the ``aten._convert_weight_to_int4pack_for_cpu`` layout: per
+group of 32 weights along K, 4-bit values ``q`` in [0, 15] with a scale ``s`` and a zero ``z``, and
+``w = (q - 8) * s + z``. A GGUF Q4_1 block (``w = d * q + m``) is exactly that form with ``s = d`` and
+``z = m + 8 d``: with fp32 scales the kernel reproduces the file's dequantized weights bit for bit.
+On x86, though, only the bf16 kernel is vectorized (fp32 and fp16 take a scalar loop several times
+slower than the dense fp32 matmul), so the packed path runs in bf16: scales, zeros, activations and the
+kernel's output are rounded to bf16 (8-bit mantissa) around an fp32 accumulation. Answers therefore
+agree with the fp32 path token for token only most of the time; ``bench/qa_latency.py`` measures how
+often.
+
+The dense weights stay (shared, not copied): prefill, teacher-forced scoring and anything that needs
+gradients use them, so those calls are exactly the fp32 path. A call switches by its token count:
+the bf16 kernel's cost grows with the tokens (it dequantizes the weights again for every 4 of them)
+while the fp32 matmul's barely does, so the packed form wins up to :data:`DECODE_MAX_TOKENS` tokens
+and loses beyond (one AVX2 core, SmolLM2's 210 linears: 23 vs 52 ms at 1 token, 80 vs 93 ms at 8,
+120 vs 108 ms at 12).
+
+The LM head stays dense fp32: SmolLM2's GGUF stores it (tied to the embeddings) as Q8_0, 8-bit values
+the 4-bit form cannot hold, and a bf16 head's rounded logits (a step of 1/16 at a logit of 16) flip
+greedy choices: on 21 answers, 4-bit layers with an fp32 head matched the fp32 path's tokens in 19,
+with a bf16 head in 14.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import PreTrainedModel
+
+GROUP_SIZE = 32  # weights per scale and zero, along K (GGUF's Q4_1 block)
+# Calls with more tokens than this use the dense weights (see the module docstring).
+DECODE_MAX_TOKENS = 8
+# The kernel's layout packs N in blocks of 16 rows (a full block is 32 or 64, by CPU).
+_N_MULTIPLE = 16
+# int4pack's inner K tiling; the CPU kernel accepts any of 2, 4, 8 and reads the same values.
+_INNER_K_TILES = 2
+
+
+@dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
+class Int4Groups:
+    """A (N, K) weight as ``w = scale * q + minimum``, one scale and minimum per group of 32 along K."""
+
+    q: torch.Tensor  # (N, K) uint8 in [0, 15]
+    scale: torch.Tensor  # (N, K // GROUP_SIZE) float32
+    minimum: torch.Tensor  # (N, K // GROUP_SIZE) float32
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return int(self.q.shape[0]), int(self.q.shape[1])
+
+    def dequantize(self) -> torch.Tensor:
+        """(N, K) float32, computed as GGUF's own dequantization does (d * q + m in float32)."""
+        N, K = self.shape
+        groups = self.q.reshape(N, K // GROUP_SIZE, GROUP_SIZE).float()  # (N, G, 32)
+        return (groups * self.scale[..., None] + self.minimum[..., None]).reshape(N, K)
+
+    @staticmethod
+    def quantize(weight: torch.Tensor) -> Int4Groups:
+        """Asymmetric 4-bit groups of a dense (N, K) weight: each group's minimum and (max - min) / 15
+        steps, the rounding Q4_1 uses. For weights that come without 4-bit integers of their own."""
+        N, K = weight.shape
+        groups = weight.detach().float().reshape(N, K // GROUP_SIZE, GROUP_SIZE)  # (N, G, 32)
+        low, high = groups.amin(-1), groups.amax(-1)  # (N, G)
+        scale = (high - low) / 15
+        # A constant group has no step: q = 0 and the minimum give it back exactly.
+        inverse = torch.where(scale > 0, 1 / scale, torch.zeros_like(scale))
+        q = ((groups - low[..., None]) * inverse[..., None]).round().clamp(0, 15)
+        return Int4Groups(q=q.to(torch.uint8).reshape(N, K), scale=scale, minimum=low)
+
+
+def packable(linear: nn.Linear) -> bool:
+    """Whether the int4pack kernel takes this layer's shape (K in whole groups, N in blocks of 16)."""
+    return linear.in_features % GROUP_SIZE == 0 and linear.out_features % _N_MULTIPLE == 0
+
+
+def _wants_dense(x: torch.Tensor) -> bool:
+    """Many tokens (prefill, scoring) or a gradient to carry: the dense fp32 weights."""
+    tokens = x.numel() // x.shape[-1]
+    return tokens > DECODE_MAX_TOKENS or (torch.is_grad_enabled() and x.requires_grad)
+
+
+class PackedLinear(nn.Module):
+    """A frozen linear layer with its 4-bit groups packed beside the dense weight it came from."""
+
+    def __init__(self, dense: nn.Linear, groups: Int4Groups):
+        super().__init__()
+        if groups.shape != tuple(dense.weight.shape) or not packable(dense):
+            raise ValueError(
+                f"cannot pack a {tuple(dense.weight.shape)} linear from {groups.shape} 4-bit groups "
+                f"(K must be a multiple of {GROUP_SIZE}, N of {_N_MULTIPLE})"
+            )
+        self.in_features, self.out_features = dense.in_features, dense.out_features
+        # The same Parameter objects: the state dict, the content hash and the dense path are unchanged.
+        self.weight = dense.weight
+        self.bias = dense.bias
+        packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(groups.q.to(torch.int32), _INNER_K_TILES)
+        zero = groups.minimum + 8 * groups.scale  # the kernel subtracts 8 from q: w = (q - 8) s + z
+        scales_and_zeros = torch.stack([groups.scale.t(), zero.t()], dim=-1)  # (K // 32, N, 2)
+        # Not persistent: derived from the weight, so checkpoints and state dicts never carry them.
+        self.register_buffer("packed", packed, persistent=False)  # (N, K // 2) uint8
+        self.register_buffer(
+            "scales_and_zeros", scales_and_zeros.to(torch.bfloat16).contiguous(), persistent=False
+        )
+
+    @property
+    def packed_bytes(self) -> int:
+        return self.packed.numel() + self.scales_and_zeros.numel() * self.scales_and_zeros.element_size()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., K) -> (..., N)
+        if _wants_dense(x):
+            return F.linear(x, self.weight, self.bias)
+        # (tokens, K) bf16 with contiguous rows, as the kernel requires: one conversion does both.
+        flat = x.reshape(-1, self.in_features).to(torch.bfloat16, memory_format=torch.contiguous_format)
+        out = torch.ops.aten._weight_int4pack_mm_for_cpu(flat, self.packed, GROUP_SIZE, self.scales_and_zeros)
+        out = out.to(x.dtype).reshape(*x.shape[:-1], self.out_features)  # (..., N)
+        return out if self.bias is None else out + self.bias
+
+
+@dataclass(frozen=True)
+class DecodeWeights:
+    """What packing did to a model: how many layers, the bytes one decoded token reads, and the memory the
+    packed copies add beside the dense weights."""
+
+    packed_linears: int  # decoder-layer linears in the 4-bit form
+    dense_linears: int  # decoder-layer linears left dense (a shape the kernel does not take)
+    bytes_per_token: int  # weight bytes one decoding step reads on the packed path, the fp32 head included
+    added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros)
+    source: str  # where the 4-bit values came from: "gguf" (the file's own integers) or "quantized"
+
+
+def pack_for_decode(model: PreTrainedModel, groups: Mapping[str, Int4Groups] | None = None) -> DecodeWeights:
+    """Swap ``model``'s decoder-layer linears for :class:`PackedLinear`, in place (the head stays).
+
+    ``groups`` maps module names (``model.layers.0.self_attn.q_proj``) to the 4-bit values a quantized
+    file stores; each must reproduce the layer's dense weight bit for bit (ValueError otherwise: the
+    file and the loaded weights disagree). Layers without an entry stay dense. With ``groups`` None
+    every packable layer is quantized from its own weight (:meth:`Int4Groups.quantize`)."""
+    linears = [
+        (name, module)
+        for name, module in model.named_modules()
+        if isinstance(module, nn.Linear) and ".layers." in f".{name}"
+    ]
+    packed = dense = 0
+    bytes_per_token = added = 0
+    for name, linear in linears:
+        if groups is None:
+            source = Int4Groups.quantize(linear.weight) if packable(linear) else None
+        else:
+            source = groups.get(name)
+            if source is not None and not torch.equal(source.dequantize(), linear.weight.detach()):
+                raise ValueError(f"{name}: the file's 4-bit values do not reproduce the loaded weight")
+        if source is None:
+            dense += 1
+            bytes_per_token += linear.weight.numel() * linear.weight.element_size()
+            continue
+        module = PackedLinear(linear, source)
+        model.set_submodule(name, module)
+        packed += 1
+        bytes_per_token += module.packed_bytes
+        added += module.packed_bytes
+    head = model.get_output_embeddings().weight
+    bytes_per_token += head.numel() * head.element_size()
+    return DecodeWeights(
+        packed_linears=packed,
+        dense_linears=dense,
+        bytes_per_token=bytes_per_token,
+        added_bytes=added,
+        source="quantized" if groups is None else "gguf",
+    )

@@ -1,0 +1,313 @@
+"""The 4-bit decode path (model/lm/packed.py, model/lm/gguf_blocks.py) against the fp32 path: the
+kernel's zero-point convention, Q4_1 held exactly by the int4pack form, prefill and gradients on the
+dense weights, logits / greedy tokens / attention rows on a tiny model and on SmolLM2, the GGUF's own
+integers read and cached, ``--llm DIR`` quantized at load, and the ``--no-packed`` switch."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from gguf import GGMLQuantizationType, GGUFWriter
+from gguf.quants import dequantize, quantize
+from transformers.modeling_gguf_pytorch_utils import LlamaTensorProcessor
+
+from model.lm.bevlm import BevLM, BevLmConfig
+from model.lm.gguf_blocks import q4_1_linears
+from model.lm.llm import HfDirSpec, SmolLM2Spec, TinySpec, build_tiny_tokenizer, load_llm
+from model.lm.packed import DECODE_MAX_TOKENS, GROUP_SIZE, Int4Groups, PackedLinear, pack_for_decode
+from model.lm.projector import ProjectorConfig
+
+REPO = Path(__file__).resolve().parents[1]
+C, BEV_HW, GRID = 8, (8, 8), (4, 4)
+QUESTIONS = (
+    "Are there moving cars to the front left of the ego car?",
+    "What is the future state of the car?",
+    "Predict the behavior of the ego vehicle.",
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One thread, as tests/test_lm.py: the tiny model gains nothing from two, and a busy machine slows
+    two-thread decoding several times."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def int4pack_mm(x: torch.Tensor, groups: Int4Groups, dtype: torch.dtype) -> torch.Tensor:
+    """The kernel on its own: (M, K) x -> (M, N), scales and zeros in ``dtype``, zero = min + 8 scale."""
+    packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(groups.q.to(torch.int32), 2)
+    zero = groups.minimum + 8 * groups.scale
+    scales_and_zeros = torch.stack([groups.scale.t(), zero.t()], dim=-1).to(dtype).contiguous()
+    return torch.ops.aten._weight_int4pack_mm_for_cpu(x.to(dtype), packed, GROUP_SIZE, scales_and_zeros)
+
+
+def q4_1_like(N: int, K: int, seed: int = 0) -> Int4Groups:
+    """Random groups with fp16 scales and minimums, as a Q4_1 block stores them."""
+    g = torch.Generator().manual_seed(seed)
+    scale = (torch.rand(N, K // GROUP_SIZE, generator=g) * 0.02 + 1e-3).half().float()
+    minimum = (-8 * scale + torch.randn(N, K // GROUP_SIZE, generator=g) * 1e-3).half().float()
+    q = torch.randint(0, 16, (N, K), generator=g, dtype=torch.uint8)
+    return Int4Groups(q=q, scale=scale, minimum=minimum)
+
+
+# ---------------------------------------------------------------------------------------------
+# The kernel and the form
+
+
+def test_kernel_zero_point_convention_is_q_minus_8():
+    """Multiplying the identity reads the weights back: w = (q - 8) * scale + zero, not q * scale + zero."""
+    N, K = 32, 64
+    g = torch.Generator().manual_seed(0)
+    q = torch.randint(0, 16, (N, K), generator=g, dtype=torch.int32)
+    scale, zero = torch.rand(K // GROUP_SIZE, N, generator=g), torch.randn(K // GROUP_SIZE, N, generator=g)
+    packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(q, 2)
+    weights_t = torch.ops.aten._weight_int4pack_mm_for_cpu(
+        torch.eye(K), packed, GROUP_SIZE, torch.stack([scale, zero], -1)
+    )  # (K, N) = W^T
+    s, z = scale.repeat_interleave(GROUP_SIZE, 0), zero.repeat_interleave(GROUP_SIZE, 0)  # (K, N)
+    torch.testing.assert_close(weights_t, (q.t() - 8) * s + z, rtol=0, atol=1e-6)
+    assert (weights_t - (q.t() * s + z)).abs().max() > 0.1
+
+
+def test_int4pack_holds_q4_1_exactly_with_fp32_scales_and_close_in_bf16():
+    groups = q4_1_like(64, 128)
+    reference = groups.dequantize()  # (N, K), as GGUF dequantizes: d * q + m in float32
+    K = reference.shape[1]
+    assert torch.equal(int4pack_mm(torch.eye(K), groups, torch.float32).t(), reference)
+    # bf16 scales, zeros and output (the vectorized kernel's): close, not exact.
+    in_bf16 = int4pack_mm(torch.eye(K), groups, torch.bfloat16).t().float()
+    assert 0 < (in_bf16 - reference).abs().max() <= 0.01 * reference.abs().max()
+
+
+def test_quantize_round_trips_within_half_a_step():
+    weight = torch.randn(48, 96)
+    weight[0, :GROUP_SIZE] = 0.25  # a constant group has no step and comes back exactly
+    groups = Int4Groups.quantize(weight)
+    error = (groups.dequantize() - weight).abs().reshape(48, -1, GROUP_SIZE)
+    assert bool((error <= groups.scale[..., None] / 2 + 1e-6).all())
+    assert torch.equal(groups.dequantize()[0, :GROUP_SIZE], weight[0, :GROUP_SIZE])
+
+
+def test_packed_linear_uses_the_kernel_for_few_tokens_and_the_dense_weight_otherwise():
+    torch.manual_seed(0)
+    dense = torch.nn.Linear(64, 48, bias=True).requires_grad_(False)
+    groups = q4_1_like(48, 64)
+    dense.weight.copy_(groups.dequantize())
+    packed = PackedLinear(dense, groups)
+    assert set(packed.state_dict()) == {"weight", "bias"}  # the packed buffers never reach a checkpoint
+    few = torch.randn(1, DECODE_MAX_TOKENS, 64)
+    torch.testing.assert_close(packed(few), dense(few), rtol=2e-2, atol=2e-2 * dense(few).abs().max())
+    assert not torch.equal(packed(few), dense(few))  # bf16: close, not exact
+    many = torch.randn(1, DECODE_MAX_TOKENS + 1, 64)
+    assert torch.equal(packed(many), dense(many))
+    x = few.clone().requires_grad_(True)  # a gradient to carry: the dense weights, whatever the length
+    packed(x).sum().backward()
+    assert torch.equal(x.grad, dense.weight.sum(0).expand_as(x))
+    with pytest.raises(ValueError, match="cannot pack"):
+        PackedLinear(torch.nn.Linear(40, 48), q4_1_like(48, 64))
+
+
+# ---------------------------------------------------------------------------------------------
+# A tiny model, packed and not
+
+
+@pytest.fixture(scope="module")
+def tiny_pair() -> tuple[BevLM, BevLM]:
+    """(packed, fp32) BevLMs on the same tiny LLM weights and the same projector."""
+    packed, fp32 = load_llm(TinySpec(packed=True)), load_llm(TinySpec())
+    assert packed.content_hash == fp32.content_hash and packed.name == fp32.name
+    assert packed.decode is not None and fp32.decode is None
+    assert packed.decode.packed_linears == 2 * 7 and packed.decode.source == "quantized"
+    config = BevLmConfig(bev_channels=C, bev_hw=BEV_HW, projector=ProjectorConfig(token_grid=GRID))
+    torch.manual_seed(0)
+    model_packed = BevLM(None, packed, config)
+    torch.manual_seed(0)
+    model_fp32 = BevLM(None, fp32, config)
+    # The tiny model's weights are not 4-bit values: give the fp32 model the packed form's weights, so
+    # that the two differ by the kernel alone (bf16 activations and scales), as SmolLM2's do.
+    for name, module in packed.model.named_modules():
+        if isinstance(module, PackedLinear):
+            K, N = module.in_features, module.out_features
+            weights_t = torch.ops.aten._weight_int4pack_mm_for_cpu(
+                torch.eye(K), module.packed, GROUP_SIZE, module.scales_and_zeros.float()
+            )
+            module.weight.copy_(weights_t.t())
+            fp32.model.get_submodule(name).weight.copy_(weights_t.t())
+            assert module.weight.shape == (N, K)
+    return model_packed, model_fp32
+
+
+def bev_tokens(model: BevLM, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        return model.tokens(torch.randn(1, C, *BEV_HW, generator=g)) * 20.0
+
+
+def test_tiny_prefill_is_the_fp32_path_exactly(tiny_pair):
+    packed, fp32 = tiny_pair
+    tokens = bev_tokens(packed, 1)
+    a, b = packed.prefill(tokens), fp32.prefill(tokens)
+    assert a.length == b.length > DECODE_MAX_TOKENS
+    for (ka, va), (kb, vb) in zip(a.layers, b.layers, strict=True):
+        assert torch.equal(ka, kb) and torch.equal(va, vb)
+
+
+def test_tiny_decode_logits_close_and_greedy_tokens_and_attention_equal(tiny_pair):
+    packed, fp32 = tiny_pair
+    for seed, question in enumerate(QUESTIONS, start=1):
+        tokens = bev_tokens(packed, seed)
+        prefix_a, prefix_b = packed.prefill(tokens), fp32.prefill(tokens)
+        a = packed.answer(prefix_a, question, max_new_tokens=8, min_new_tokens=8)
+        b = fp32.answer(prefix_b, question, max_new_tokens=8, min_new_tokens=8)
+        assert a.token_ids == b.token_ids
+        torch.testing.assert_close(a.attention, b.attention, rtol=0, atol=2e-2)
+        assert a.logprob == pytest.approx(b.logprob, abs=0.05 * len(a.token_ids))
+    # Logits of a call short enough for the packed kernel, against fp32.
+    ids = torch.tensor([packed.prefix_ids[: DECODE_MAX_TOKENS // 2]])
+    with torch.no_grad():
+        logits_a, logits_b = packed.llm(input_ids=ids).logits[0], fp32.llm(input_ids=ids).logits[0]
+    assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
+
+
+def test_tiny_scores_and_gradients_run_on_the_dense_weights(tiny_pair):
+    packed, fp32 = tiny_pair
+    tokens = bev_tokens(packed, 1)
+    answer = fp32.answer(fp32.prefill(tokens), QUESTIONS[0], max_new_tokens=4)
+    grads = []
+    for model in tiny_pair:
+        x = tokens.clone().requires_grad_(True)
+        scored = model.score_answer(x, QUESTIONS[0], answer.token_ids, output_attentions=True)
+        scored.logprobs.sum().backward()
+        grads.append((scored.logprobs.detach(), x.grad, scored.attentions))
+    (lp_a, grad_a, att_a), (lp_b, grad_b, att_b) = grads
+    assert torch.equal(lp_a, lp_b) and torch.equal(grad_a, grad_b)
+    assert all(torch.equal(x, y) for x, y in zip(att_a, att_b, strict=True))
+
+
+def test_pack_refuses_4bit_values_that_do_not_reproduce_the_weights():
+    llm = load_llm(TinySpec())
+    name = "model.layers.0.self_attn.q_proj"
+    weight = llm.model.get_submodule(name).weight
+    with pytest.raises(ValueError, match="do not reproduce"):
+        pack_for_decode(llm.model, {name: Int4Groups.quantize(weight)})  # rounded: not the same weight
+
+
+def test_hf_directory_in_bf16_is_quantized_at_load(tmp_path):
+    model_dir = tmp_path / "tiny-bf16"
+    source = load_llm(TinySpec())
+    source.model.to(torch.bfloat16).save_pretrained(model_dir)
+    build_tiny_tokenizer().save_pretrained(model_dir)
+    packed = load_llm(HfDirSpec(model_dir, cache_dir=tmp_path / "cache", packed=True))
+    fp32 = load_llm(HfDirSpec(model_dir, cache_dir=tmp_path / "cache"))
+    assert packed.decode is not None and packed.decode.source == "quantized"
+    assert packed.decode.packed_linears == 14 and packed.content_hash == fp32.content_hash
+    # The packed model decodes what it holds, the 4-bit rounding of each weight (within half a step,
+    # see above): an fp32 model given those rounded weights answers alike, up to bf16.
+    for name, module in fp32.model.named_modules():
+        if isinstance(packed.model.get_submodule(name), PackedLinear):
+            module.weight.copy_(Int4Groups.quantize(module.weight).dequantize())
+    ids = torch.tensor([[5, 17, 33]])
+    with torch.no_grad():
+        logits_a, logits_b = packed.model(input_ids=ids).logits[0], fp32.model(input_ids=ids).logits[0]
+    assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
+    assert torch.equal(logits_a.argmax(-1), logits_b.argmax(-1))
+
+
+# ---------------------------------------------------------------------------------------------
+# GGUF Q4_1 blocks
+
+
+def test_q4_1_blocks_read_from_a_gguf_in_transformers_row_order_and_cached(tmp_path):
+    """A llama GGUF with Q4_1 q/k/v projections: the 4-bit groups dequantize to exactly what gguf's own
+    dequantization and transformers' q/k row permutation give; the second read comes from the cache."""
+    heads, kv_heads, hidden = 4, 2, 64
+    shapes = {"attn_q": (hidden, hidden), "attn_k": (32, hidden), "attn_v": (32, hidden)}
+    rng = np.random.default_rng(0)
+    path = tmp_path / "tiny.gguf"
+    writer = GGUFWriter(str(path), "llama")
+    expected = {}
+    for kind, (n, k) in shapes.items():
+        raw = quantize(rng.standard_normal((n, k)).astype(np.float32), GGMLQuantizationType.Q4_1)
+        writer.add_tensor(f"blk.0.{kind}.weight", raw, raw_dtype=GGMLQuantizationType.Q4_1)
+        processor = LlamaTensorProcessor(
+            config={"num_attention_heads": heads, "num_key_value_heads": kv_heads}
+        )
+        weights = processor.process(
+            dequantize(raw, GGMLQuantizationType.Q4_1), f"blk.0.{kind}.weight"
+        ).weights
+        expected[kind] = torch.from_numpy(np.ascontiguousarray(weights))
+    writer.add_tensor("blk.0.attn_norm.weight", np.ones(hidden, dtype=np.float32))  # not Q4_1: left out
+    writer.write_header_to_file()
+    writer.write_kv_data_to_file()
+    writer.write_tensors_to_file()
+    writer.close()
+
+    cache = tmp_path / "q4_1.safetensors"
+    groups = q4_1_linears(path, cache, heads, kv_heads)
+    modules = {"attn_q": "self_attn.q_proj", "attn_k": "self_attn.k_proj", "attn_v": "self_attn.v_proj"}
+    assert set(groups) == {f"model.layers.0.{m}" for m in modules.values()}
+    for kind, module in modules.items():
+        assert torch.equal(groups[f"model.layers.0.{module}"].dequantize(), expected[kind])
+    path.unlink()  # the cache alone now
+    again = q4_1_linears(path, cache, heads, kv_heads)
+    assert all(
+        torch.equal(again[n].q, g.q) and torch.equal(again[n].scale, g.scale) for n, g in groups.items()
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# SmolLM2 and the command line
+
+
+@pytest.mark.slow
+def test_smollm2_packed_from_the_gguf_integers_against_fp32():
+    """Every decoder linear packed from the file's own Q4_1 integers (pack_for_decode checks each one
+    reproduces the dequantized fp32 weight bit for bit), then the answer of tests/test_lm.py on both."""
+    packed, fp32 = load_llm(SmolLM2Spec(packed=True)), load_llm(SmolLM2Spec())
+    assert packed.decode is not None and packed.decode.source == "gguf"
+    assert packed.decode.packed_linears == 30 * 7 and packed.decode.dense_linears == 0
+    config = BevLmConfig(bev_channels=32, bev_hw=(10, 10), projector=ProjectorConfig(token_grid=(10, 10)))
+    torch.manual_seed(0)
+    model_packed = BevLM(None, packed, config)
+    torch.manual_seed(0)
+    model_fp32 = BevLM(None, fp32, config)
+    with torch.no_grad():
+        tokens = model_packed.tokens(torch.randn(1, 32, 10, 10))
+    question = "What is the capital of France?"
+    a = model_packed.answer(model_packed.prefill(tokens), question, max_new_tokens=12)
+    b = model_fp32.answer(model_fp32.prefill(tokens), question, max_new_tokens=12)
+    assert a.token_ids == b.token_ids and "Paris" in a.text
+    torch.testing.assert_close(a.attention, b.attention, rtol=0, atol=2e-2)
+    ids = torch.tensor([model_packed.prefix_ids[:4]])
+    with torch.no_grad():
+        logits_a, logits_b = (
+            packed.model(input_ids=ids).logits[0, -1],
+            fp32.model(input_ids=ids).logits[0, -1],
+        )
+    assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
+    assert int(logits_a.argmax()) == int(logits_b.argmax())
+
+
+def test_serve_decodes_packed_unless_told_not_to():
+    sys.path.insert(0, str(REPO))
+    import serve
+
+    assert serve.parse_args([]).packed
+    assert not serve.parse_args(["--no-packed"]).packed
+
+
+def test_bench_names_why_llamacpp_was_not_measured(tmp_path):
+    sys.path.insert(0, str(REPO / "bench"))
+    from qa_latency import llamacpp_figures
+
+    missing = llamacpp_figures(tmp_path / "no-python", threads=2, repeats=1)
+    assert missing["llamacpp_tokens_per_s"] is None and "setup_llamacpp.sh" in missing["llamacpp_reason"]
+    without = llamacpp_figures(Path(sys.executable), threads=2, repeats=1)  # the suite's venv has none
+    assert without["llamacpp_tokens_per_s"] is None and "does not import" in without["llamacpp_reason"]
