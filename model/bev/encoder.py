@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.bev.backbone import BackboneConfig, ImageBackbone
+from model.bev.depth import DepthHead, anchor_depth_weights
 from model.bev.inputs import CameraBatch
 from model.data.geometry import BevGrid
 from model.data.sample import CAMERA_NAMES
@@ -51,6 +52,13 @@ class BevEncoderConfig:
     # on each side; BEVFormer-tiny uses 450x800, UniAD 928x1600. Any size works at run time.
     image_hw: tuple[int, int] = (224, 400)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    # Per-pixel depth bins (and classes) predicted on the finest FPN level, supervised by the LiDAR
+    # sweep in the detect stage (``model.bev.depth``); 0 builds no depth head (BEVFormer has none).
+    depth_bins: int = 0
+    depth_range: tuple[float, float] = (1.0, 61.0)  # metres along the camera axis the bins cover
+    # Scale each pillar point's sampled features by the predicted probability of its own depth
+    # (``depth.anchor_depth_weights``); needs depth_bins > 0.
+    depth_weighted_sca: bool = False
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:
@@ -62,6 +70,10 @@ class BevEncoderConfig:
                 f"backbone.fpn_channels={self.backbone.fpn_channels} must equal embed_dim={self.embed_dim}: "
                 "the cross-attention reads FPN features as values"
             )
+        if self.depth_bins < 0 or (self.depth_weighted_sca and self.depth_bins == 0):
+            raise ValueError("depth_bins must be >= 0, and > 0 for depth_weighted_sca")
+        if not 0.0 <= self.depth_range[0] < self.depth_range[1]:
+            raise ValueError(f"depth_range must be (near, far) with 0 <= near < far, got {self.depth_range}")
 
     @staticmethod
     def paper() -> BevEncoderConfig:
@@ -90,6 +102,8 @@ class BevEncoderConfig:
 class BevEncoderOutput:
     bev: Tensor  # (B, C, rows, cols)
     image_features: list[Tensor]  # per FPN level, finest first: (B, 6, C, h_l, w_l)
+    # (B, 6, depth_bins + len(depth.PIXEL_CLASSES), h_0, w_0) on the finest level; None without the head
+    depth_logits: Tensor | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -141,6 +155,14 @@ def project_reference_points(
     loc = loc.clamp(-2.0, 3.0)
     b, n = image_from_ego.shape[:2]
     return loc.view(b, n, q, d, 2), visible.view(b, n, q, d)
+
+
+def reference_depths(points_ego: Tensor, image_from_ego: Tensor) -> Tensor:
+    """Depth along each camera's axis of the pillar points (Q, D, 3) -> (B, 6, Q, D) metres."""
+    q, d, _ = points_ego.shape
+    homog = torch.cat([points_ego, torch.ones_like(points_ego[..., :1])], dim=-1).view(1, 1, q * d, 4)
+    depth = (homog @ image_from_ego.transpose(-1, -2))[..., 2]  # (B, 6, Q*D)
+    return depth.view(*image_from_ego.shape[:2], q, d)
 
 
 def align_prev_bev(prev_bev: Tensor, T_prev_ego_from_cur_ego: Tensor, grid: BevGrid) -> Tensor:
@@ -233,10 +255,12 @@ class SpatialCrossAttention(nn.Module):
         _init_deformable_projections(self)
 
     def forward(
-        self, query: Tensor, query_pos: Tensor, features: list[Tensor], ref_cam: Tensor, visible: Tensor
-    ) -> Tensor:
+        self, query: Tensor, query_pos: Tensor, features: list[Tensor], ref_cam: Tensor, visible: Tensor,
+        anchor_weight: Tensor | None = None,
+    ) -> Tensor:  # fmt: skip
         """query (B, Q, C), query_pos (Q, C), features per level (B, 6, C, h_l, w_l),
-        ref_cam (B, 6, Q, D, 2), visible (B, 6, Q, D) -> (B, Q, C)."""
+        ref_cam (B, 6, Q, D, 2), visible (B, 6, Q, D), anchor_weight (B, 6, Q, D) or None (the depth
+        weighting: each pillar point's sampled values scaled by it) -> (B, Q, C)."""
         b, q, c = query.shape
         n = features[0].shape[1]
         heads, levels = self.num_heads, self.num_levels
@@ -256,6 +280,11 @@ class SpatialCrossAttention(nn.Module):
         weights_r = weights[batch_idx, idx]  # (B, 6, M, heads, L, D*P)
         ref_idx = idx[..., None, None].expand(-1, -1, -1, anchors, 2)  # (B, 6, M, D, 2)
         ref_r = torch.gather(ref_cam, 2, ref_idx)  # (B, 6, M, D, 2)
+        if anchor_weight is not None:
+            aw_r = torch.gather(anchor_weight, 2, ref_idx[..., 0])  # (B, 6, M, D)
+            shape = weights_r.shape
+            weights_r = weights_r.view(*shape[:-1], anchors, ppa) * aw_r[:, :, :, None, None, :, None]
+            weights_r = weights_r.view(shape)
 
         # Offsets are in pixels of each level (BEVFormer divides by the level's (w, h)).
         level_wh = torch.tensor([[f.shape[-1], f.shape[-2]] for f in features], dtype=query.dtype)  # (L, 2)
@@ -345,10 +374,10 @@ class EncoderLayer(nn.Module):
 
     def forward(
         self, query: Tensor, query_pos: Tensor, prev_bev: Tensor | None, ref_2d: Tensor,
-        features: list[Tensor], ref_cam: Tensor, visible: Tensor,
+        features: list[Tensor], ref_cam: Tensor, visible: Tensor, anchor_weight: Tensor | None = None,
     ) -> Tensor:  # fmt: skip
         query = self.norm1(self.temporal(query, query_pos, prev_bev, ref_2d, self.grid))  # (B, Q, C)
-        query = self.norm2(self.spatial(query, query_pos, features, ref_cam, visible))
+        query = self.norm2(self.spatial(query, query_pos, features, ref_cam, visible, anchor_weight))
         return self.norm3(query + self.ffn(query))
 
 
@@ -369,6 +398,9 @@ class BevEncoder(nn.Module):
         self.camera_embed = nn.Parameter(torch.randn(NUM_CAMERAS, c) * 0.02)  # (6, C)
         self.level_embed = nn.Parameter(torch.randn(config.backbone.num_levels, c) * 0.02)  # (L, C)
         self.layers = nn.ModuleList(EncoderLayer(config) for _ in range(config.num_layers))
+        self.depth_head = (
+            DepthHead(c, config.depth_bins, config.backbone.norm_groups) if config.depth_bins else None
+        )
         # Derived from the config, so not saved in checkpoints (persistent=False).
         self.register_buffer("pillars_ego", pillar_points_ego(grid, config.num_z_anchors), persistent=False)
         rr, cc = torch.meshgrid(torch.arange(grid.rows), torch.arange(grid.cols), indexing="ij")
@@ -423,11 +455,24 @@ class BevEncoder(nn.Module):
             for lvl, f in enumerate(image_features)
         ]  # per level (B, 6, C, h_l, w_l)
         ref_cam, visible = self.camera_reference_points(batch)
+        depth_logits = anchor_weight = None
+        if self.depth_head is not None:
+            finest = image_features[0]  # (B, 6, C, h_0, w_0)
+            depth_logits = self.depth_head(finest.flatten(0, 1)).view(
+                b, finest.shape[1], -1, *finest.shape[-2:]
+            )
+            if self.config.depth_weighted_sca:
+                ref_depth = reference_depths(self.pillars_ego, batch.image_from_ego().to(self.pillars_ego))
+                anchor_weight = anchor_depth_weights(
+                    depth_logits[:, :, : self.config.depth_bins], ref_cam, ref_depth, self.config.depth_range
+                )  # (B, 6, Q, D)
         query_pos = self.positional_embedding()  # (Q, C)
         query = self.bev_queries[None].expand(b, -1, -1)  # (B, Q, C)
         for layer in self.layers:
-            query = layer(query, query_pos, history, self.ref_2d, values, ref_cam, visible)
-        return BevEncoderOutput(bev=queries_to_bev(query, grid), image_features=image_features)
+            query = layer(query, query_pos, history, self.ref_2d, values, ref_cam, visible, anchor_weight)
+        return BevEncoderOutput(
+            bev=queries_to_bev(query, grid), image_features=image_features, depth_logits=depth_logits
+        )
 
     def forward(
         self,

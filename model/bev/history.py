@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator
 import torch
 from torch import Tensor, nn
 
-from model.bev.encoder import BevEncoder
+from model.bev.encoder import BevEncoder, BevEncoderOutput
 from model.bev.inputs import CameraBatch, ego_motion, samples_to_batch
 from model.data.sample import Sample
 from model.data.split import SplitItem, TrainSplit
@@ -64,28 +64,45 @@ def encode_items(
 
     With ``history``, items with a previous key frame take its :func:`history_bev` aligned by ego
     motion; the items with and without one are encoded as two batches."""
+    return encode_items_full(encoder, split, items, image_hw, history, device).bev
+
+
+def encode_items_full(
+    encoder: BevEncoder,
+    split: TrainSplit,
+    items: list[SplitItem],
+    image_hw: tuple[int, int],
+    history: bool,
+    device: torch.device,
+) -> BevEncoderOutput:
+    """As :func:`encode_items`, with the current frames' depth logits (the detect stage's pixel loss);
+    ``image_features`` is left empty (the two batches' features are not needed together)."""
     samples = [split.sample(item.token) for item in items]
     if not history:
-        return encoder(samples_to_batch(samples, image_hw).to(device))
+        out = encoder.encode(samples_to_batch(samples, image_hw).to(device))
+        return BevEncoderOutput(bev=out.bev, image_features=[], depth_logits=out.depth_logits)
     with_prev = [i for i, item in enumerate(items) if item.prev_token is not None]
     without = [i for i, item in enumerate(items) if item.prev_token is None]
-    out: list[Tensor | None] = [None] * len(items)
+    bevs: list[Tensor | None] = [None] * len(items)
+    depths: list[Tensor | None] = [None] * len(items)
+
+    def scatter(indices: list[int], out: BevEncoderOutput) -> None:
+        for j, i in enumerate(indices):
+            bevs[i] = out.bev[j]
+            depths[i] = None if out.depth_logits is None else out.depth_logits[j]
+
     if without:
-        bev = encoder(samples_to_batch([samples[i] for i in without], image_hw).to(device))
-        for j, i in enumerate(without):
-            out[i] = bev[j]
+        scatter(without, encoder.encode(samples_to_batch([samples[i] for i in without], image_hw).to(device)))
     if with_prev:
         prevs = [split.sample(items[i].prev_token) for i in with_prev]  # type: ignore[arg-type]
         prev_bev = history_bev(encoder, samples_to_batch(prevs, image_hw).to(device))  # (b, C, rows, cols)
         motion = torch.stack([ego_motion(p, samples[i]) for p, i in zip(prevs, with_prev, strict=True)])
-        bev = encoder(
-            samples_to_batch([samples[i] for i in with_prev], image_hw).to(device),
-            prev_bev=prev_bev,
-            T_prev_ego_from_cur_ego=motion.to(device),
+        batch = samples_to_batch([samples[i] for i in with_prev], image_hw).to(device)
+        scatter(
+            with_prev, encoder.encode(batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=motion.to(device))
         )
-        for j, i in enumerate(with_prev):
-            out[i] = bev[j]
-    return torch.stack(out)  # type: ignore[arg-type]
+    depth = None if depths[0] is None else torch.stack(depths)  # type: ignore[arg-type]
+    return BevEncoderOutput(bev=torch.stack(bevs), image_features=[], depth_logits=depth)  # type: ignore[arg-type]
 
 
 def encode_image_items(

@@ -115,6 +115,13 @@ class DetectConfig:
 
     loop: LoopConfig = LoopConfig(epochs=4.0, global_batch=4, checkpoint_every=25)
     optim: OptimConfig = OptimConfig(lr=1e-3, weight_decay=0.01, warmup_steps=20, min_lr_ratio=0.05)
+    # Weight of the LiDAR-supervised per-pixel depth and class losses (``model.bev.depth``; BEVDepth's
+    # lever), added to the detection loss. Needs ``model.encoder.depth_bins`` > 0; 0: not trained.
+    depth_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.depth_weight < 0:
+            raise ConfigError(f"detect.depth_weight must be >= 0, got {self.depth_weight}")
 
 
 @dataclass(frozen=True)

@@ -41,9 +41,10 @@ from torch import Tensor, nn
 from transformers import AutoModelForCausalLM
 
 from model.assemble import build_bevlm
+from model.bev.depth import PixelTargets, pixel_loss, sample_pixel_targets, stack_targets
 from model.bev.detection import DetectionHead, DetectionOutput, build_targets, detection_loss
 from model.bev.encoder import BevEncoder
-from model.bev.history import FrozenBev, encode_items, eval_mode
+from model.bev.history import FrozenBev, encode_items, encode_items_full, eval_mode
 from model.bev.planner import (
     PlannerHead,
     PlanTarget,
@@ -205,6 +206,7 @@ class DetectStage(_StageBase):
             load_checkpoint(init.path, {"encoder": self.encoder, "detection": self.detection})
         self.items = split.items
         self.llm_ref: LoadedLlm | LlmRef | None = None
+        self._targets: dict[str, PixelTargets] = {}
 
     def param_groups(self) -> list[ParamGroup]:
         optim = self.config.detect.optim
@@ -228,24 +230,35 @@ class DetectStage(_StageBase):
 
     def loss(self, slots) -> StepLoss:
         items = self._items(slots)
-        bev = encode_items(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
+        out = encode_items_full(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
         losses = per_sample_detection(
-            self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
+            self.detection(out.bev), [self.split.sample(i.token).boxes for i in items], self.detection
         )
         total = torch.stack([loss.total for loss in losses]).sum()
-        return StepLoss(
-            total=total,
-            parts={
-                "loss": float(total.detach()),
-                "heatmap": sum(float(x.heatmap.detach()) for x in losses),
-                "regression": sum(float(x.regression.detach()) for x in losses),
-                **(
-                    {"occupancy": sum(float(x.occupancy.detach()) for x in losses if x.occupancy is not None)}
-                    if self.detection.occupancy is not None
-                    else {}
-                ),
-            },
-        )
+        parts = {
+            "heatmap": sum(float(x.heatmap.detach()) for x in losses),
+            "regression": sum(float(x.regression.detach()) for x in losses),
+        }
+        if self.detection.occupancy is not None:
+            parts["occupancy"] = sum(float(x.occupancy.detach()) for x in losses if x.occupancy is not None)
+        weight = self.config.detect.depth_weight
+        if weight > 0:
+            if out.depth_logits is None:
+                raise ConfigError("detect.depth_weight > 0 needs model.encoder.depth_bins > 0")
+            targets = stack_targets([self._pixel_targets(item) for item in items])
+            depth, cls = pixel_loss(out.depth_logits, targets, self.config.model.encoder.depth_bins)
+            # Per sample like the detection sum above, so the two keep their ratio at any batch size.
+            total = total + weight * len(items) * (depth + cls)
+            parts |= {"depth": float(depth.detach()), "pixel_class": float(cls.detach())}
+        return StepLoss(total=total, parts={"loss": float(total.detach()), **parts})
+
+    def _pixel_targets(self, item: SplitItem) -> PixelTargets:
+        """The sample's LiDAR depth and class targets, computed once (they do not change)."""
+        cached = self._targets.get(item.token)
+        if cached is None:
+            cached = pixel_targets(self.split.sample(item.token), self.config.model)
+            self._targets[item.token] = cached
+        return cached
 
     @torch.no_grad()
     def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
@@ -259,6 +272,19 @@ class DetectStage(_StageBase):
         )
 
 
+def pixel_targets(sample, model: ModelConfig) -> PixelTargets:
+    """LiDAR depth/class targets of ``sample`` on the encoder's finest FPN level."""
+    enc = model.encoder
+    return sample_pixel_targets(
+        sample,
+        enc.image_hw,
+        enc.backbone.level_strides[0],
+        enc.backbone.level_hw(enc.image_hw)[0],
+        enc.depth_range,
+        enc.depth_bins,
+    )
+
+
 def validate_detection(
     encoder: BevEncoder,
     head: DetectionHead,
@@ -267,20 +293,26 @@ def validate_detection(
     model: ModelConfig,
     device,
 ) -> dict[str, float]:
-    heat, reg, occ = [], [], []
+    heat, reg, occ, depth, cls = [], [], [], [], []
     with eval_mode(encoder), eval_mode(head), torch.no_grad():
         for item in items:
-            bev = encode_items(encoder, split, [item], *_encoding(model), device)
-            (loss,) = per_sample_detection(head(bev), [split.sample(item.token).boxes], head)
+            out = encode_items_full(encoder, split, [item], *_encoding(model), device)
+            (loss,) = per_sample_detection(head(out.bev), [split.sample(item.token).boxes], head)
             heat.append(float(loss.heatmap))
             reg.append(float(loss.regression))
             if loss.occupancy is not None:
                 occ.append(float(loss.occupancy))
+            if out.depth_logits is not None:
+                targets = pixel_targets(split.sample(item.token), model)
+                d, c = pixel_loss(out.depth_logits, targets, model.encoder.depth_bins)
+                depth.append(float(d))
+                cls.append(float(c))
     return {
         "det_heatmap": float(np.mean(heat)),
         "det_regression": float(np.mean(reg)),
         "det_loss": float(np.mean(heat) + np.mean(reg)),  # CenterPoint's two terms: comparable across runs
         **({"det_occupancy": float(np.mean(occ))} if occ else {}),
+        **({"det_depth": float(np.mean(depth)), "det_pixel_class": float(np.mean(cls))} if depth else {}),
         "det_samples": len(items),
     }
 
