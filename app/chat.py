@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import enum
 import html
+import math
 import re
 from dataclasses import dataclass, field
+
+from app.overlays import CLASS_COLORS, OTHER_COLOR
 
 MAX_QUESTION_CHARS = 2000  # longer input is refused with a message, not sent to the model
 
@@ -20,6 +24,28 @@ _MARKDOWN_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+\-!|~=$^])")
 # so escapes cannot stop it: a word joiner breaks the patterns it looks for (www., scheme://, x@y).
 _AUTOLINK = re.compile(r"(?i)(?<=www)(?=\.)|(?<=:)(?=//)|(?<=@)")
 _WORD_JOINER = "\u2060"
+
+
+# What a first-time viewer sees, and what the two models are (phrased from checkpoints/*/MODEL_CARD.md
+# and model/train/stages.py).
+FIRST_LOOK_MARKDOWN = (
+    "_The cameras (bottom) and the 3D view show one key frame with its ground-truth boxes; ask a question "
+    "here, and **Where it looked** (left) shows where in the bird's-eye view (BEV) the answer looked._  \n"
+    "_**baseline**: a BEV encoder trained for detection only, with the projector into the frozen LLM "
+    "aligned on top. **distilled**: the same encoder trained further through the frozen LLM's answer "
+    "loss plus detection (semantic distillation)._"
+)
+
+
+def box_legend_markdown() -> str:
+    """One line naming the box classes in their overlay colours (viser's markdown renders inline HTML).
+    A coloured square rather than coloured words: light hues are hard to read as text on white."""
+    entries = [*CLASS_COLORS.items(), ("other", OTHER_COLOR)]
+    chips = [
+        f'<span style="color:#{r:02x}{g:02x}{b:02x}">■</span>&nbsp;{name.replace("_", " ")}'
+        for name, (r, g, b) in entries
+    ]
+    return "Boxes: " + " ".join(chips)
 
 
 class QuestionError(ValueError):
@@ -64,6 +90,50 @@ def escape_markdown(text: str) -> str:
     return html.escape(text, quote=False)
 
 
+class MapVerdict(enum.Enum):
+    """Does the where-it-looked map explain the answer?"""
+
+    YES = "yes"
+    NO = "no"
+    UNCLEAR = "unclear"
+
+
+MAP_EXPLAINS = "map explains the answer"  # how every faithfulness line of the viewer starts
+# Thresholds of :func:`map_verdict` on the knock-out faithfulness score (nats; see its docstring).
+MAP_EXPLAINS_FROM = 0.1
+MAP_FAILS_AT = 0.0
+
+FAITHFULNESS_HELP = (
+    "_Map explains the answer: yes when hiding the map's brightest 10 % of cells makes the answer clearly "
+    "less likely than hiding as many random cells, no when it matters no more than random cells; the "
+    "number is the difference in log-probability._"
+)
+
+
+def map_verdict(score: float) -> MapVerdict:
+    """Plain verdict on a knock-out faithfulness score (``model.lm.attribution.faithfulness``).
+
+    The score is log p(answer) lost when the map's top 10 % cells are knocked out, minus the mean loss
+    for as many random cells (nats, summed over the answer's tokens). Yes from +0.1: the map's cells
+    cost the answer at least ~10 % of its probability (e^-0.1 = 0.90) more than random ones, a margin
+    chosen to stand clear of the scatter of four random draws (a fixed rule, not a noise level measured
+    per answer). No at 0 or below: the map's cells matter no more than random ones, the same line the
+    evaluation's "faithful" share draws (score > 0). Between the two, and for a NaN score (an empty
+    answer), unclear: a small edge over random that noise can make."""
+    if math.isnan(score):
+        return MapVerdict.UNCLEAR
+    if score >= MAP_EXPLAINS_FROM:
+        return MapVerdict.YES
+    if score <= MAP_FAILS_AT:
+        return MapVerdict.NO
+    return MapVerdict.UNCLEAR
+
+
+def faithfulness_words(score: float) -> str:
+    """The verdict with its number, as every faithfulness line of the viewer shows it."""
+    return f"{MAP_EXPLAINS}: {map_verdict(score).value} ({score:+.2f})"
+
+
 @dataclass(frozen=True)
 class ModelReply:
     """One model's answer to a turn."""
@@ -72,6 +142,7 @@ class ModelReply:
     text: str
     correct: bool | None = None  # None when there is no ground truth to compare with
     faithfulness: float | None = None
+    rouge_l: float | None = None  # against a free-text ground truth, where ``correct`` has no verdict
 
 
 @dataclass(frozen=True)
@@ -102,7 +173,9 @@ class Conversation:
             for reply in turn.replies:
                 # Words, not emoji: headless and minimal browsers often lack an emoji font.
                 verdict = {None: "", True: " — **right**", False: " — **wrong**"}[reply.correct]
-                faith = "" if reply.faithfulness is None else f" _(faithfulness {reply.faithfulness:+.2f})_"
+                if reply.rouge_l is not None:  # a free-form truth: a match score, not right / wrong
+                    verdict = f" — _matches the ground truth: ROUGE-L {reply.rouge_l:.2f}_"
+                faith = "" if reply.faithfulness is None else f" · _{faithfulness_words(reply.faithfulness)}_"
                 name, text = escape_markdown(reply.model_name), escape_markdown(reply.text)
                 parts.append(f"**{name}:** {text}{verdict}{faith}")
             if turn.ground_truth is not None:

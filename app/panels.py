@@ -24,11 +24,28 @@ import numpy as np
 import viser
 from viser import uplot
 
-from app.chat import escape_markdown, safe_text
+from app.chat import (
+    FAITHFULNESS_HELP,
+    FIRST_LOOK_MARKDOWN,
+    MAP_EXPLAINS,
+    box_legend_markdown,
+    escape_markdown,
+    faithfulness_words,
+    safe_text,
+)
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
 from app.models import BASELINE, DISTILLED
 from app.overlays import camera_mosaic, overlay_sample
 from app.probes import OBJECT_QUESTIONS, CounterfactualView, MoveAlongLane, MoveTo, RemoveObject, TagLink
+from app.questions import (
+    CATEGORY_OPTIONS,
+    NO_QUESTIONS,
+    QuestionChoice,
+    choice_for,
+    dropdown_options,
+    filter_choices,
+    question_choices,
+)
 from app.replay import (
     HAZARD,
     SCENARIO_KINDS,
@@ -60,8 +77,6 @@ log = logging.getLogger(__name__)
 PLAY_INTERVAL_S = 0.5  # nuScenes key frames are 2 Hz: play at recorded speed
 WHOLE_ANSWER = "whole answer"
 NO_BOX = "_Click a box (or a camera image in the 3D view)._"
-PICK_QUESTION = "— pick a DriveLM question —"
-NO_QUESTIONS = "— no DriveLM questions for this key frame —"
 GROUND_LABELS = {
     GroundMap.DIFFERENCE: "difference (distilled − baseline)",
     GroundMap.BASELINE: "baseline",
@@ -104,6 +119,7 @@ class TabUi:
         self._probe_thread: threading.Thread | None = None
         self._move_armed = False  # the next click on the ground moves the selected object there
         self._tags: list[TagLink] = []
+        self._drivelm_choices: list[QuestionChoice] = []  # the shown key frame's, unfiltered
         self._replay_thread: threading.Thread | None = None
         self._build()
         first = backend.scene_names()[0]
@@ -128,10 +144,17 @@ class TabUi:
             self.sample_info = gui.add_markdown("")
 
         with gui.add_folder("Ask BEVLM"):
+            self.first_look = gui.add_markdown(FIRST_LOOK_MARKDOWN)
             self.model_dropdown = gui.add_dropdown(
                 "Model",
                 [c.value for c in (ModelChoice.DISTILLED, ModelChoice.BASELINE, ModelChoice.BOTH)],
                 hint="both: ask both models and compare where they looked",
+            )
+            self.drivelm_category = gui.add_dropdown(
+                "Category", CATEGORY_OPTIONS, hint="show only this DriveLM category's questions"
+            )
+            self.drivelm_search = gui.add_text(
+                "Find", "", hint="show only DriveLM questions containing this text (e.g. c1, car, CAM_FRONT)"
             )
             self.drivelm_dropdown = gui.add_dropdown(
                 "DriveLM", [NO_QUESTIONS], hint="this key frame's DriveLM questions"
@@ -222,6 +245,7 @@ class TabUi:
             self.mosaic = gui.add_image(np.zeros((2, 3, 3), np.uint8), format="jpeg", jpeg_quality=85)
             # These two apply to the 3D view as well.
             self.show_boxes = gui.add_checkbox("Boxes", True, hint="3D boxes, in the cameras and the 3D view")
+            self.box_legend = gui.add_markdown(box_legend_markdown())
             self.show_heatmap = gui.add_checkbox("Heatmap", True, hint="where the last answer looked")
         self.camera_panel.float(x=15, y=-15, width=640)
 
@@ -259,6 +283,9 @@ class TabUi:
         self.drivelm_dropdown.on_update(
             g(lambda _: self._quiet or self._pick_drivelm(self.drivelm_dropdown.value))
         )
+        # On the refresh thread, so a filter and a frame change rewrite the dropdown in the order they came.
+        self.drivelm_category.on_update(g(lambda _: self._quiet or self._in_background(self._filter_drivelm)))
+        self.drivelm_search.on_update(g(lambda _: self._quiet or self._in_background(self._filter_drivelm)))
         self.ask_button.on_click(g(lambda _: self._start_ask()))
         self.token_dropdown.on_update(g(lambda _: self._quiet or self._set_token(self.token_dropdown.value)))
         self.method_dropdown.on_update(
@@ -369,15 +396,9 @@ class TabUi:
         view = self.session.view()
         self._say("")
         self.sample_info.content = _sample_markdown(view)
-        questions = self.session.drivelm_questions()
-        with self._quietly():
-            self.drivelm_dropdown.options = (
-                [PICK_QUESTION] + [_question_option(i, q.question) for i, q in enumerate(questions)]
-                if questions
-                else [NO_QUESTIONS]
-            )
-            self.drivelm_dropdown.disabled = not questions
-            self.drivelm_dropdown.value = self.drivelm_dropdown.options[0]
+        # The category and search stay as they were: someone looking for one kind of question steps on.
+        self._drivelm_choices = question_choices(self.session.drivelm_questions(), view.sample)
+        self._filter_drivelm()
         # Per-frame selections start afresh: an object or answer token of another frame is not this one's
         # (the Session keys both by sample; the widgets must say so too).
         if self.session.selected_box is None:
@@ -674,13 +695,19 @@ class TabUi:
         self.session.set_model_choice(value)
         self.session.encode_ahead()
 
+    def _filter_drivelm(self) -> None:
+        choices = self._drivelm_choices
+        shown = filter_choices(choices, self.drivelm_category.value, self.drivelm_search.value)
+        with self._quietly():
+            self.drivelm_category.disabled = self.drivelm_search.disabled = not choices
+            self.drivelm_dropdown.options = dropdown_options(choices, shown)
+            self.drivelm_dropdown.disabled = not choices
+            self.drivelm_dropdown.value = self.drivelm_dropdown.options[0]
+
     def _pick_drivelm(self, option: str) -> None:
-        if option in (PICK_QUESTION, NO_QUESTIONS):
-            return
-        index = int(option.split(".", 1)[0]) - 1
-        questions = self.session.drivelm_questions()
-        if 0 <= index < len(questions):
-            self.question.value = safe_text(questions[index].question)
+        choice = choice_for(self._drivelm_choices, option)
+        if choice is not None:
+            self.question.value = safe_text(choice.question)
 
     def _start_ask(self) -> None:
         text = str(self.question.value)
@@ -962,12 +989,6 @@ def _secs(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds >= 1.0 else f"{seconds * 1e3:.0f} ms"
 
 
-def _question_option(i: int, question: str) -> str:
-    question = " ".join(safe_text(question).split())  # from the QA file: one line, encodable
-    short = question if len(question) <= 70 else question[:67] + "…"
-    return f"{i + 1}. {short}"
-
-
 def _token_option(i: int, token: str) -> str:
     shown = safe_text(token.replace("\n", "⏎")).strip() or "␣"
     return f"{i + 1}. {shown}"
@@ -976,15 +997,13 @@ def _token_option(i: int, token: str) -> str:
 def _faith_markdown(views, pending: bool = False) -> str:
     parts = []
     for v in views:
-        faith = "computing…" if pending else ("n/a" if v.faithfulness is None else f"{v.faithfulness:+.2f}")
-        parts.append(
-            f"**{escape_markdown(v.model_name)}** faithfulness {escape_markdown(faith)} · "
-            f"{100 * v.bev_share:.0f} % of attention on BEV tokens"
-        )
-    parts.append(
-        "_faithfulness: drop in log p(answer) when the map's top 10 % cells are knocked out, minus the "
-        "drop for random cells; > 0 means the map points at what the answer used._"
-    )
+        if pending or v.faithfulness is None:
+            faith = f"{MAP_EXPLAINS}: {'computing…' if pending else 'n/a'}"
+        else:
+            faith = faithfulness_words(v.faithfulness)
+        share = f"{100 * v.bev_share:.0f} % of attention on BEV tokens"
+        parts.append(f"**{escape_markdown(v.model_name)}** {faith} · {share}")
+    parts.append(FAITHFULNESS_HELP)
     return "  \n".join(parts)
 
 

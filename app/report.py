@@ -1,21 +1,27 @@
 """A self-contained HTML report of a viewer session, for sharing: no scripts, no outside requests.
 
-Images are embedded as base64 data URIs (camera mosaics as JPEG, BEV maps as PNG) and every piece of
-user, data or model text is HTML-escaped (after :func:`app.chat.safe_text`, so the file always encodes
-as UTF-8).
+Images are embedded as base64 data URIs (camera mosaics as JPEG, BEV maps as PNG, each map with its
+colour bar drawn in) and every piece of user, data or model text is HTML-escaped (after
+:func:`app.chat.safe_text`, so the file always encodes as UTF-8). Each entry records what reproduces it
+(scene, key frame, sample, checkpoints, map method, answer token, layers), and the report the time of
+export and the code's git commit.
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import html
+import subprocess
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from app.chat import safe_text
+from app.chat import faithfulness_words, safe_text
 from app.heatmap import (
     DIVERGING,
     TURBO,
@@ -29,9 +35,14 @@ from app.heatmap import (
 from app.overlays import box_color, camera_mosaic
 from model.data.geometry import BevGrid, footprints
 from model.data.sample import Box3D
+from model.lm.attribution import MapMethod
 
 REPORT_TILE_SIZE = (480, 270)  # per camera in the mosaic; keeps a report of ~20 questions a few MB
 BEV_IMAGE_PX = 300  # rendered side of a BEV map
+# Colour bar under each map: cv2's simplex font at this scale draws digits 14 px tall, legible at 1:1.
+_BAR_FONT, _BAR_FONT_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.65
+_BAR_STRIP_PX, _BAR_MARGIN_PX = 14, 8
+_REPO_ROOT = Path(__file__).resolve().parents[1]
 # The browser itself refuses scripts and any outside fetch, whatever a question contains.
 _CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
 
@@ -45,6 +56,34 @@ class ModelAnswer:
     bev_map: np.ndarray | None = None  # (rows, cols) attention over the BEV grid
     correct: bool | None = None  # None without ground truth
     faithfulness: float | None = None
+    rouge_l: float | None = None  # against a free-text ground truth, where ``correct`` has no verdict
+    checkpoint: str | None = None  # what identifies the weights (the checkpoint directory); None: unknown
+
+
+@dataclass(frozen=True)
+class KeyFramePosition:
+    """Where a sample sits in its scene, numbered from 1 as the viewer's chat tags ("key frame N")."""
+
+    number: int
+    count: int
+
+    @property
+    def label(self) -> str:
+        return f"key frame {self.number} of {self.count}"
+
+
+@dataclass(frozen=True)
+class MapSource:
+    """Which where-it-looked map an entry's figures show: what the viewer needs to draw it again."""
+
+    method: MapMethod = MapMethod.MEAN
+    token: str | None = None  # the answer token's text; None: the map of the whole answer
+    layers: range | None = None  # 0-based as the viewer's layer slider; None: not recorded
+
+    @property
+    def label(self) -> str:
+        token = "whole answer" if self.token is None else f"answer token “{self.token.strip()}”"
+        return f"{self.method.value} · {token} · {_layers_label(self.layers)}"
 
 
 @dataclass(frozen=True)
@@ -63,10 +102,32 @@ class ReportEntry:
     ground_truth: str | None = None
     bev_extent: BevGrid = field(default_factory=BevGrid)  # metric range of the maps (ego marker)
     boxes: tuple[Box3D, ...] = ()  # the key frame's ground truth (ego frame), outlined on every map
+    key_frame: KeyFramePosition | None = None  # None: not known
+    map_source: MapSource = field(default_factory=MapSource)
 
 
-def build_report(entries: Sequence[ReportEntry], title: str = "BEVLM Viewer session") -> str:
-    """The whole report as one HTML document."""
+@functools.cache
+def code_commit(root: Path = _REPO_ROOT) -> str | None:
+    """The short git commit of the code at ``root``, read once per root; None when ``root`` is not a git
+    checkout, git is missing or it hangs (a report without its commit beats no report)."""
+    try:
+        done = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = done.stdout.strip()
+    return commit if done.returncode == 0 and commit else None
+
+
+def build_report(
+    entries: Sequence[ReportEntry],
+    title: str = "BEVLM Viewer session",
+    exported_at: datetime | None = None,
+) -> str:
+    """The whole report as one HTML document; ``exported_at`` (default: now) is shown in UTC."""
+    when = (exported_at or datetime.now(UTC)).astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    commit = code_commit() or "unknown"
     sections = [_entry_html(i + 1, entry) for i, entry in enumerate(entries)]
     body = "\n".join(sections) if sections else "<p>No questions were asked in this session.</p>"
     return f"""<!DOCTYPE html>
@@ -81,13 +142,16 @@ section {{ border-top: 1px solid #ccc; padding-top: 1em; margin-top: 2em; }}
 .mosaic {{ max-width: 100%; height: auto; }}
 .maps {{ display: flex; flex-wrap: wrap; gap: 1em; }}
 figure {{ margin: 0; }}
-figcaption {{ font-size: 0.9em; color: #555; }}
+figcaption {{ font-size: 0.9em; color: #555; max-width: {BEV_IMAGE_PX}px; }}
 .answer {{ margin: 0.3em 0; }}
 .gt {{ color: #225522; }}
+.small {{ font-size: 0.8em; color: #555; margin: 0.2em 0; }}
 </style>
 </head>
 <body>
 <h1>{_escape(title)}</h1>
+<p class="small">Exported {when} (UTC) from code commit <code>{_escape(commit)}</code>. BEV maps: ego at the
+white triangle, facing up; ground-truth boxes outlined; layers numbered from 0 as in the viewer.</p>
 {body}
 </body>
 </html>
@@ -96,18 +160,29 @@ figcaption {{ font-size: 0.9em; color: #555; }}
 
 def _entry_html(number: int, entry: ReportEntry) -> str:
     e = _escape
+    where = f"Scene {e(entry.scene_name)}"
+    if entry.key_frame is not None:
+        where += f" · {e(entry.key_frame.label)}"
+    checkpoints = " · ".join(
+        f"{e(a.model_name)} <code>{e(a.checkpoint or 'unknown')}</code>" for a in entry.answers
+    )
     parts = [
         "<section>",
         f"<h2>Question {number}</h2>",
-        f"<p>Scene {e(entry.scene_name)}, sample <code>{e(entry.sample_token)}</code></p>",
+        f"<p>{where}</p>",
+        f'<p class="small">sample <code>{e(entry.sample_token)}</code></p>',
+        f'<p class="small">checkpoints: {checkpoints}</p>',
         f"<p><strong>Question:</strong> {e(entry.question)}</p>",
     ]
     for ans in entry.answers:
-        verdict = "" if ans.correct is None else (" (correct)" if ans.correct else " (wrong)")
-        faith = "" if ans.faithfulness is None else f", faithfulness {ans.faithfulness:+.2f}"
-        parts.append(
-            f'<p class="answer"><strong>{e(ans.model_name)}:</strong> {e(ans.answer)}{e(verdict + faith)}</p>'
-        )
+        # Verdict and score in parentheses after the answer's own punctuation, never glued onto it.
+        notes = [] if ans.correct is None else ["correct" if ans.correct else "wrong"]
+        if ans.rouge_l is not None:
+            notes.append(f"matches the ground truth: ROUGE-L {ans.rouge_l:.2f}")
+        if ans.faithfulness is not None:
+            notes.append(faithfulness_words(ans.faithfulness))
+        note = f" ({' · '.join(notes)})" if notes else ""
+        parts.append(f'<p class="answer"><strong>{e(ans.model_name)}:</strong> {e(ans.answer)}{e(note)}</p>')
     if entry.ground_truth is not None:
         parts.append(f'<p class="gt"><strong>Ground truth:</strong> {e(entry.ground_truth)}</p>')
     if entry.camera_images:
@@ -117,16 +192,17 @@ def _entry_html(number: int, entry: ReportEntry) -> str:
     if maps:
         parts.append('<div class="maps">')
         scale = shared_scale(*(m for _, m in maps))
+        source = entry.map_source.label
         for name, bev_map in maps:
             parts.append(
-                _bev_figure(f"{name} attention", bev_map, scale, TURBO, entry.bev_extent, entry.boxes)
+                _bev_figure(f"{name} · {source}", bev_map, scale, TURBO, entry.bev_extent, entry.boxes)
             )
         if len(maps) == 2:
             (name0, map0), (name1, map1) = maps
             diff = difference_map(map1, map0)
             parts.append(
                 _bev_figure(
-                    f"{name1} − {name0}",
+                    f"{name1} − {name0} · {source}",
                     diff,
                     symmetric_scale(diff),
                     DIVERGING,
@@ -147,12 +223,33 @@ def _bev_figure(
     extent: BevGrid,
     boxes: Sequence[Box3D] = (),
 ) -> str:
-    image = render_bev_image(bev_map, scale, cmap, extent, boxes)
-    label = f"{caption} (scale {scale.vmin:.3g} to {scale.vmax:.3g}; ego facing up)"
+    image = np.vstack([render_bev_image(bev_map, scale, cmap, extent, boxes), colour_bar(scale, cmap)])
     return (
         f'<figure><img alt="{_escape(caption)}" src="{_data_uri(image, ".png")}">'
-        f"<figcaption>{_escape(label)}</figcaption></figure>"
+        f"<figcaption>{_escape(caption)}</figcaption></figure>"
     )
+
+
+def colour_bar(scale: ColorScale, cmap: Colormap, width: int = BEV_IMAGE_PX) -> np.ndarray:
+    """(h, width, 3) RGB: ``cmap`` from ``scale.vmin`` (left) to ``scale.vmax`` (right) on white, with
+    the two ends and the middle value written under it, so the map's colours read as numbers."""
+    strip_w = width - 2 * _BAR_MARGIN_PX
+    ramp = np.linspace(scale.vmin, scale.vmax, strip_w)[None]  # (1, strip_w)
+    strip, _ = colorize(ramp, scale, cmap)
+    (_, text_h), baseline = cv2.getTextSize("0", _BAR_FONT, _BAR_FONT_SCALE, 1)
+    top, bottom = _BAR_MARGIN_PX, _BAR_MARGIN_PX + _BAR_STRIP_PX
+    bar = np.full((bottom + text_h + baseline + 2 * _BAR_MARGIN_PX, width, 3), 255, np.uint8)
+    bar[top:bottom, _BAR_MARGIN_PX : _BAR_MARGIN_PX + strip_w] = strip
+    cv2.rectangle(bar, (_BAR_MARGIN_PX - 1, top - 1), (_BAR_MARGIN_PX + strip_w, bottom), (0, 0, 0), 1)
+    text_y = bottom + _BAR_MARGIN_PX // 2 + text_h
+    middle = (scale.vmin + scale.vmax) / 2
+    # The end labels align with the strip's ends, the middle one is centred on it.
+    for value, align in ((scale.vmin, 0.0), (middle, 0.5), (scale.vmax, 1.0)):
+        text = f"{value:.3g}"
+        (text_w, _), _ = cv2.getTextSize(text, _BAR_FONT, _BAR_FONT_SCALE, 1)
+        x = round(_BAR_MARGIN_PX + align * (strip_w - text_w))
+        cv2.putText(bar, text, (x, text_y), _BAR_FONT, _BAR_FONT_SCALE, (0, 0, 0), 1, cv2.LINE_AA)
+    return bar
 
 
 def render_bev_image(
@@ -192,6 +289,14 @@ def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid)
         polygon = np.round(np.stack([u, v], axis=1)).astype(np.int32)
         cv2.polylines(image, [polygon], True, (0, 0, 0), 4, cv2.LINE_AA)
         cv2.polylines(image, [polygon], True, box_color(box), 2, cv2.LINE_AA)
+
+
+def _layers_label(layers: range | None) -> str:
+    if layers is None:
+        return "layers not recorded"
+    if len(layers) == 1:
+        return f"layer {layers.start}"
+    return f"layers {layers.start}–{layers[-1]}"
 
 
 def _escape(text: str) -> str:

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from pycocoevalcap.rouge.rouge import Rouge
 
 from app.chat import Conversation, ModelReply, QuestionError, Turn, clean_question, safe_text
 from app.config import DatasetPaths
@@ -62,7 +63,7 @@ from app.replay import (
     ScenarioReplay,
     ScenarioReplayer,
 )
-from app.report import ModelAnswer, ReportEntry, build_report
+from app.report import KeyFramePosition, MapSource, ModelAnswer, ReportEntry, build_report
 from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
 from model.data.geometry import BevGrid
@@ -135,6 +136,7 @@ class TurnAnswer:
     model_name: str
     qa: QaAnswer
     correct: bool | None  # None without ground truth or for long free-form answers
+    rouge_l: float | None = None  # ROUGE-L F against a free-form ground truth (where correct is None)
 
     @property
     def text(self) -> str:
@@ -235,6 +237,23 @@ def judge_answer(prediction: str, truth: str) -> bool | None:
     if len(t.split()) <= SHORT_ANSWER_WORDS:
         return normalize_answer(prediction) == t
     return None
+
+
+def rouge_l(prediction: str, truth: str) -> float:
+    """ROUGE-L F (pycocoevalcap's, beta 1.2, as DriveLM's language score) of ``prediction`` against
+    ``truth``: 1.0 for the same words in the same order. Both are normalised as ``judge_answer`` does,
+    which stands in for the evaluation's PTB tokenizer (a Java program, too slow to start per answer)."""
+    return float(Rouge().calc_score([normalize_answer(prediction)], [normalize_answer(truth)]))
+
+
+def turn_answer(qa: QaAnswer, truth: str | None) -> TurnAnswer:
+    """``qa`` checked against the ground truth. DriveLM's accuracy rule (exact match: yes/no, short
+    and multiple-choice answers) gives right / wrong where it applies (``judge_answer``); a free-form
+    truth, which DriveLM scores with language metrics instead, gets ROUGE-L."""
+    if truth is None:
+        return TurnAnswer(qa.model_name, qa, None)
+    correct = judge_answer(qa.answer.text, truth)
+    return TurnAnswer(qa.model_name, qa, correct, rouge_l(qa.answer.text, truth) if correct is None else None)
 
 
 def _question_key(text: str) -> str:
@@ -597,10 +616,7 @@ class Session:
         # The sample asked about, not the one shown now: the tab may have moved on while the model worked.
         gt = self._ground_truth(token, text)
         truth = gt.answer if gt is not None else None
-        answers = tuple(
-            TurnAnswer(qa.model_name, qa, judge_answer(qa.answer.text, truth) if truth is not None else None)
-            for qa in qas
-        )
+        answers = tuple(turn_answer(qa, truth) for qa in qas)
         seconds = time.perf_counter() - t0
         result = TurnResult(
             TurnStatus.OK, f"answered in {seconds:.1f} s", text, token, answers, truth, seconds
@@ -633,6 +649,7 @@ class Session:
                             a.text or "(no answer)",
                             a.correct,
                             a.qa.faithfulness.score if a.qa.faithfulness is not None else None,
+                            a.rouge_l,
                         )
                         for a in answers
                     ),
@@ -818,9 +835,16 @@ class Session:
         return camera_mosaic(self.camera_images(show_boxes, show_heatmap))
 
     def export_report(self) -> str:
-        """A self-contained HTML report of this tab's questions (images, BEV maps, answers)."""
+        """A self-contained HTML report of this tab's questions (images, BEV maps, answers, and what
+        reproduces them). SessionError before any question: an empty page would only puzzle."""
         with self._lock:
             records = list(self._records)
+        if not records:
+            raise SessionError("Nothing to export yet: ask a question first.")
+        # The maps kept for every turn (``whole_maps``) and the chat's faithfulness score are both of
+        # the whole answer's mean attention over all layers, whatever the panel shows now.
+        source = MapSource(MapMethod.MEAN, token=None, layers=range(self.backend.num_layers))
+        models = self.backend.models.models
         entries = []
         for record in records:
             result = record.result
@@ -842,9 +866,14 @@ class Session:
                     bev_map=record.whole_maps[a.model_name],
                     correct=a.correct,
                     faithfulness=record.faith.get(self._default_faith_key(a.model_name)),
+                    rouge_l=a.rouge_l,
+                    checkpoint=str(models[a.model_name].source),
                 )
                 for a in result.answers
             )
+            # Numbered as the chat's "key frame N" tag; a turn is always asked on a sample of its scene.
+            scene_tokens = self.backend.scene_samples(self.backend.scene(record.scene_name))
+            key_frame = KeyFramePosition(scene_tokens.index(result.sample_token) + 1, len(scene_tokens))
             entries.append(
                 ReportEntry(
                     question=result.question,
@@ -855,9 +884,11 @@ class Session:
                     ground_truth=result.ground_truth,
                     bev_extent=grid,
                     boxes=tuple(sample.boxes),
+                    key_frame=key_frame,
+                    map_source=source,
                 )
             )
-        return build_report(entries)
+        return build_report(entries)  # stamped with the time of export
 
     # -- probes: selected object, counterfactual, c-tags -----------------------------------------
 

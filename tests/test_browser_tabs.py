@@ -17,7 +17,7 @@ from test_browser import CHROMIUM, CHROMIUM_ARGS, QUESTION_INPUT
 from test_session import TinySplit, make_backend
 from viewer_server import Served, serve_viewer, wait_until
 
-from app.chat import safe_text
+from app.chat import MAP_EXPLAINS, safe_text
 from app.config import resolve_dataset
 from app.panels import TabUi
 from app.session import Backend
@@ -92,7 +92,7 @@ PAGE_PICTURE_SUMS = """([w, h]) => Array.from(document.images)
 def map_settled(tab: TabUi) -> bool:
     """The map is drawn and its faithfulness scores are in: the last step of showing an answer."""
     shown = tab.faithfulness.content
-    return tab.map_image.visible and "faithfulness " in shown and "computing" not in shown
+    return tab.map_image.visible and MAP_EXPLAINS in shown and "computing" not in shown
 
 
 def shown_map(tab: TabUi) -> tuple[tuple[int, int], int]:

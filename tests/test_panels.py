@@ -12,7 +12,7 @@ import pytest
 import viser
 from test_session import YES_NO_Q, make_backend, write_tiny_split
 
-from app.chat import escape_markdown
+from app.chat import MAP_EXPLAINS, escape_markdown
 from app.overlays import CLASS_COLORS
 from app.panels import NO_BOX, WHOLE_ANSWER, TabUi
 from app.session import Backend
@@ -70,7 +70,7 @@ def test_ask_puts_the_answer_in_the_chat_and_updates_the_heatmap(ui):
     assert ui.question.value == ""  # cleared for the next question
     heat = ui.scene_view.heatmap
     assert heat.visible and heat.image.ndim == 3 and heat.image.shape[2] == 4 and heat.image[..., 3].max() > 0
-    assert ui.map_image.visible and "faithfulness" in ui.faithfulness.content
+    assert ui.map_image.visible and MAP_EXPLAINS in ui.faithfulness.content
     # The map carries the key frame's ground-truth footprints (three cars) in the car colour.
     car = np.array(CLASS_COLORS["car"], dtype=np.uint8)
     assert int(np.all(ui.map_image.image == car, axis=2).sum()) > 20
@@ -92,7 +92,7 @@ def test_both_models_show_side_by_side_maps_and_difference(ui):
     wait_for(lambda: ui.ground_dropdown.visible)  # the last widget the refresh writes
     assert ui.map_image.visible and "distilled − baseline" in ui.map_image.label
     assert ui.map_image.image.shape[1] > 2 * 300  # two 300 px maps (report.BEV_IMAGE_PX) side by side
-    assert ui.faithfulness.content.count("faithfulness") >= 2
+    assert ui.faithfulness.content.count(MAP_EXPLAINS) >= 2  # one line per model
 
 
 def test_switching_samples_and_bad_input_never_raise(ui):

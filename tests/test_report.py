@@ -4,15 +4,31 @@ and escapes whatever the user or the model wrote."""
 from __future__ import annotations
 
 import base64
+import re
+from datetime import UTC, datetime, timedelta, timezone
 from html.parser import HTMLParser
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
+from test_session import YES_NO_Q, make_backend, write_tiny_split
 
-from app.report import ModelAnswer, ReportEntry, build_report
+from app.heatmap import DIVERGING, TURBO, ColorScale
+from app.report import (
+    BEV_IMAGE_PX,
+    KeyFramePosition,
+    MapSource,
+    ModelAnswer,
+    ReportEntry,
+    build_report,
+    code_commit,
+    colour_bar,
+)
+from app.session import SessionError
 from model.data.rig import make_rig
 from model.data.sample import load_rgb
+from model.lm.attribution import MapMethod
 
 
 class _Collector(HTMLParser):
@@ -21,14 +37,31 @@ class _Collector(HTMLParser):
         self.tags: list[str] = []
         self.img_srcs: list[str] = []
         self.text: list[str] = []
+        self.captions: list[str] = []
+        self._open: list[str] = []
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
         self.tags.append(tag)
         if tag == "img":
             self.img_srcs.append(dict(attrs)["src"] or "")
+        elif tag == "figcaption":
+            self.captions.append("")
+        if tag not in {"img", "meta"}:  # void elements have no end tag
+            self._open.append(tag)
+
+    def handle_endtag(self, tag: str) -> None:
+        if self._open and self._open[-1] == tag:
+            self._open.pop()
 
     def handle_data(self, data: str) -> None:
         self.text.append(data)
+        if "figcaption" in self._open:
+            self.captions[-1] += data
+
+    @property
+    def visible_text(self) -> str:
+        """The body text as a reader sees it: whitespace collapsed."""
+        return " ".join("".join(self.text).split())
 
 
 def _camera_images(tmp_path: Path) -> dict[str, np.ndarray]:
@@ -45,6 +78,31 @@ def _parse(document: str) -> _Collector:
     collector.feed(document)
     collector.close()
     return collector
+
+
+def _decode(src: str) -> np.ndarray:
+    """A data URI's image as RGB."""
+    raw = np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8)
+    return cv2.imdecode(raw, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _two_model_entry(tmp_path: Path, **fields) -> ReportEntry:
+    rng = np.random.default_rng(1)
+    answers = (
+        ModelAnswer("baseline", "The car is parked.", rng.random((25, 25)), correct=False,
+                    faithfulness=-0.37, checkpoint="/ckpt/baseline-run3"),
+        ModelAnswer("distilled", "The car is moving.", rng.random((25, 25)), correct=True,
+                    faithfulness=0.25, checkpoint="/ckpt/distilled-run7"),
+    )  # fmt: skip
+    return ReportEntry(
+        question="Is the car moving?",
+        scene_name="scene-0061",
+        sample_token="ca9a282c9e77460f8360f564131a8af5",
+        camera_images=_camera_images(tmp_path),
+        answers=answers,
+        ground_truth="Yes.",
+        **fields,
+    )
 
 
 def test_report_embeds_images_and_escapes_text(tmp_path: Path) -> None:
@@ -71,8 +129,8 @@ def test_report_embeds_images_and_escapes_text(tmp_path: Path) -> None:
     text = "".join(parsed.text)
     assert question in text and "No <b>." in text  # shown literally, as text
     assert "&lt;script&gt;" in document
-    assert "Ground truth:" in text and "Yes." in text and "(correct)" in text and "(wrong)" in text
-    assert "faithfulness +0.25" in text
+    assert "Ground truth:" in text and "Yes." in text
+    assert "No <b>. (wrong)" in text and "Yes. (correct · map explains the answer: yes (+0.25))" in text
     # One mosaic, two BEV maps and their difference; the second entry has neither.
     assert len(parsed.img_srcs) == 4
     assert "distilled − baseline" in text
@@ -119,3 +177,125 @@ def test_bev_maps_outline_the_ground_truth_footprints() -> None:
     )
     colours = {tuple(int(c) for c in drawn[r, k]) for r, k in zip(rows, cols, strict=True)}
     assert CLASS_COLORS["car"] in colours
+
+
+def test_each_entry_and_the_report_record_what_reproduces_them(tmp_path: Path) -> None:
+    entry = _two_model_entry(
+        tmp_path,
+        key_frame=KeyFramePosition(7, 40),
+        map_source=MapSource(MapMethod.RELEVANCY, token=" car", layers=range(2, 5)),
+    )
+    exported = datetime(2026, 3, 4, 7, 8, 9, tzinfo=timezone(timedelta(hours=2)))
+    document = build_report([entry], exported_at=exported)
+    parsed = _parse(document)
+    text = parsed.visible_text
+
+    assert "Scene scene-0061 · key frame 7 of 40" in text
+    assert "sample ca9a282c9e77460f8360f564131a8af5" in text
+    assert "baseline /ckpt/baseline-run3" in text and "distilled /ckpt/distilled-run7" in text
+    assert "Is the car moving?" in text
+    assert "Exported 2026-03-04T05:08:09Z (UTC)" in text  # the +02:00 time, in UTC
+    commit = code_commit()
+    assert commit is not None and re.fullmatch(r"[0-9a-f]{4,40}", commit)  # the tests run in a checkout
+    assert f"code commit {commit}" in text
+    source = "relevancy · answer token “car” · layers 2–4"
+    assert parsed.captions == [
+        f"baseline · {source}",
+        f"distilled · {source}",
+        f"distilled − baseline · {source}",
+    ]
+
+
+def test_verdict_and_faithfulness_do_not_double_the_answers_punctuation(tmp_path: Path) -> None:
+    text = _parse(build_report([_two_model_entry(tmp_path)])).visible_text
+    assert "baseline: The car is parked. (wrong · map explains the answer: no (-0.37))" in text
+    assert "distilled: The car is moving. (correct · map explains the answer: yes (+0.25))" in text
+    assert "., " not in text and ".," not in text and ".." not in text
+
+
+def test_every_map_has_a_colour_bar_with_legible_numbers(tmp_path: Path) -> None:
+    parsed = _parse(build_report([_two_model_entry(tmp_path)]))
+    maps = [_decode(src) for src in parsed.img_srcs if src.startswith("data:image/png")]
+    assert len(maps) == 3  # two models and their difference
+    for image, cmap in zip(maps, (TURBO, TURBO, DIVERGING), strict=True):
+        assert image.shape[1] == BEV_IMAGE_PX and image.shape[0] > BEV_IMAGE_PX
+        bar = image[BEV_IMAGE_PX:]
+        colours = {tuple(int(c) for c in px) for px in bar.reshape(-1, 3)}
+        # The bar runs the colour map end to end (the maps themselves need not reach both ends).
+        assert tuple(int(c) for c in cmap.lut_rgb[0]) in colours
+        assert tuple(int(c) for c in cmap.lut_rgb[255]) in colours
+        # Dark pixels under the strip: the numbers, at least 12 px tall.
+        strip_rows = np.nonzero(np.all(bar == cmap.lut_rgb[0], axis=2).any(axis=1))[0]
+        below = bar[strip_rows.max() + 2 :]
+        text_rows = np.nonzero((below.max(axis=2) < 128).any(axis=1))[0]
+        assert text_rows.size and text_rows.max() - text_rows.min() + 1 >= 12
+
+
+def test_the_difference_bar_is_symmetric_about_zero() -> None:
+    bar = colour_bar(ColorScale(-0.5, 0.5), DIVERGING)
+    strip = bar[np.all(bar == DIVERGING.lut_rgb[0], axis=2).any(axis=1)][0]  # one row of the strip
+    inside = np.nonzero(np.any(strip != 255, axis=1))[0]
+    centre = strip[(inside.min() + inside.max()) // 2].astype(int)
+    neutral = DIVERGING.lut_rgb[127:129].astype(int)  # the middle entries: zero difference
+    assert np.abs(neutral - centre).max(axis=1).min() <= 3
+
+
+def test_commit_is_unknown_outside_a_checkout_or_without_git(tmp_path: Path, monkeypatch) -> None:
+    assert code_commit(tmp_path) is None  # not a git checkout
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))  # no git at all
+    assert code_commit(tmp_path / "elsewhere") is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Through the viewer's session
+
+
+@pytest.fixture(scope="module")
+def backend(tmp_path_factory):
+    split = write_tiny_split(tmp_path_factory.mktemp("report_split"), scenes=1, samples_per_scene=3)
+    b = make_backend(split)
+    yield b
+    b.close()
+
+
+def test_exporting_before_any_question_says_so(backend) -> None:
+    session = backend.new_session()
+    session.open_scene(backend.scene_names()[0])
+    with pytest.raises(SessionError, match=r"^Nothing to export yet: ask a question first\.$"):
+        session.export_report()
+
+
+def test_session_report_names_key_frame_checkpoints_and_map(backend) -> None:
+    session = backend.new_session()
+    session.open_scene(backend.scene_names()[0])
+    session.select_sample(1)
+    session.set_model_choice("both")
+    assert session.ask(YES_NO_Q, with_faithfulness=False).ok
+    before = datetime.now(UTC).replace(microsecond=0)
+    parsed = _parse(session.export_report())
+    text = parsed.visible_text
+    assert f"Scene {backend.scene_names()[0]} · key frame 2 of 3" in text
+    assert session.conversation.turns[0].where.endswith("key frame 2")  # the chat's numbering
+    for name, vm in backend.models.models.items():
+        assert f"{name} {vm.source}" in text
+    stamp = re.search(r"Exported (\S+Z) \(UTC\)", text)
+    assert stamp is not None and datetime.fromisoformat(stamp.group(1)) >= before
+    last = backend.num_layers - 1
+    assert parsed.captions[0] == f"baseline · mean · whole answer · layers 0–{last}"
+    assert len(parsed.captions) == 3
+
+
+def test_an_open_ended_answer_carries_its_match_score() -> None:
+    entry = ReportEntry(
+        question="What are objects to the front left of the ego car?",
+        scene_name="scene-0001",
+        sample_token="s1",
+        camera_images={},
+        answers=(ModelAnswer("distilled", "There is a car.", rouge_l=0.54, faithfulness=0.02),),
+        ground_truth="There is a car and a truck.",
+    )
+    text = _parse(build_report([entry])).visible_text
+    assert (
+        "There is a car. (matches the ground truth: ROUGE-L 0.54 · map explains the answer: unclear (+0.02))"
+        in text
+    )

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from app.chat import MAP_EXPLAINS, faithfulness_words
 from app.config import DatasetPaths, resolve_dataset
 from app.models import BASELINE, DISTILLED, ModelLoadError, load_models
 from app.qa import QaBusy, QaLimits
@@ -274,10 +275,10 @@ def test_faithfulness_can_follow_the_answer(backend, split):
     session.open_scene(split.scene_names[0])
     result = session.ask("Where is the truck?", with_faithfulness=False)
     assert result.ok and result.answers[0].qa.faithfulness is None
-    assert "faithfulness" not in session.conversation_markdown()
+    assert MAP_EXPLAINS not in session.conversation_markdown()
     assert session.heatmap(with_faithfulness=False).faithfulness is None
     score = session.heatmap().faithfulness  # computed in the worker now, then cached
-    assert score is not None and f"faithfulness {score:+.2f}" in session.conversation_markdown()
+    assert score is not None and faithfulness_words(score) in session.conversation_markdown()
 
 
 def test_token_layer_and_method_maps(backend, split):
