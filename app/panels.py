@@ -16,6 +16,7 @@ import contextlib
 import functools
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
@@ -34,6 +35,7 @@ from app.chat import (
     safe_text,
 )
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
+from app.mass import mass_markdown, mass_shares
 from app.models import BASELINE, DISTILLED
 from app.overlays import camera_mosaic, overlay_sample
 from app.probes import OBJECT_QUESTIONS, CounterfactualView, MoveAlongLane, MoveTo, RemoveObject, TagLink
@@ -86,6 +88,8 @@ BRAND_RGB = (44, 110, 190)
 REPLAY_RGB = {BASELINE: (230, 140, 30), DISTILLED: BRAND_RGB}  # each model's path, marker and speed
 HAZARD_RGB = (200, 30, 30)
 PENDING_CHARS = 300  # of the question being answered, echoed above the progress bar
+STALE_TICK_S = 1.0  # how often a stale map's caption updates its elapsed time
+STALE_GREY, STALE_KEEP = 150, 0.4  # a stale map is blended towards this grey, keeping this much of it
 
 
 class TabUi:
@@ -121,6 +125,13 @@ class TabUi:
         self._tags: list[TagLink] = []
         self._drivelm_choices: list[QuestionChoice] = []  # the shown key frame's, unfiltered
         self._replay_thread: threading.Thread | None = None
+        # While new maps compute the shown card is dimmed and its caption ticks the elapsed time; the
+        # lock keeps the ticker from writing its caption over the new map's.
+        self._map_card: np.ndarray | None = None  # the card last drawn, undimmed
+        self._stale_lock = threading.Lock()
+        self._stale_since: float | None = None  # time.monotonic() the awaited recompute began
+        self._stale_method = ""
+        self._stale_ticker: threading.Thread | None = None
         self._build()
         first = backend.scene_names()[0]
         with self._quietly():
@@ -267,6 +278,8 @@ class TabUi:
             # One picture: the map(s) with captions and colour bars (both models side by side plus
             # their difference when both answered).
             self.map_image = gui.add_image(np.full((2, 2, 3), 255, np.uint8), format="png", visible=False)
+            # The same map in words: each ground-truth object's share of its mass.
+            self.map_objects = gui.add_markdown("", visible=False)
 
         gui.main_panel.dock_right()
         gui.main_panel.set_width(420)
@@ -784,14 +797,61 @@ class TabUi:
         self._in_background(self._refresh_pictures)
 
     def _recompute(self) -> None:
-        """Maps for new settings: rollout / relevancy / faithfulness may take the worker seconds."""
+        """Maps for new settings: rollout / relevancy / faithfulness may take the worker seconds. Until
+        the new map is drawn the old one stays up, dimmed, with the time waited in its caption."""
         self.faithfulness.content = "_computing…_"
+        ticket = self._mark_stale()
 
         def job() -> None:
-            self._refresh_where(compute=True)
-            self._refresh_pictures()
+            try:
+                self._refresh_where(compute=True)
+                self._refresh_pictures()
+            finally:
+                self._end_stale(ticket)
 
         self._in_background(job)
+
+    def _mark_stale(self) -> float | None:
+        """Dim the shown map and start ticking its caption; returns the marking's ticket (its start), or
+        None when no map is shown. A later change's marking replaces an earlier one's."""
+        if self._map_card is None or not self.map_image.visible:
+            return None
+        with self._stale_lock:
+            self._stale_since = time.monotonic()
+            self._stale_method = self.session.method.value
+            self.map_image.image = dimmed(self._map_card)
+            self.map_image.label = stale_caption(self._stale_method, 0.0)
+            if self._stale_ticker is None:
+                self._stale_ticker = threading.Thread(
+                    target=self._tick_stale, name="bevlm-stale", daemon=True
+                )
+                self._stale_ticker.start()
+            return self._stale_since
+
+    def _tick_stale(self) -> None:
+        while not self._closed.wait(STALE_TICK_S):
+            with self._stale_lock:
+                if self._stale_since is None:
+                    self._stale_ticker = None
+                    return
+                self.map_image.label = stale_caption(self._stale_method, time.monotonic() - self._stale_since)
+
+    def _end_stale(self, ticket: float | None) -> None:
+        """The recompute of ``ticket`` is over. Had it drawn a map, ``_show_map`` ended the marking; so a
+        marking still on with this ticket means it failed (the status line says why): say so, stop."""
+        with self._stale_lock:
+            if ticket is None or self._stale_since != ticket:
+                return
+            self._stale_since = None
+            self.map_image.label = "previous map, dimmed: the new one failed (see the status line)"
+
+    def _show_map(self, card: np.ndarray, label: str) -> None:
+        """A freshly computed map card: it ends any stale marking (under the lock: no tick after it)."""
+        with self._stale_lock:
+            self._stale_since = None
+            self._map_card = card
+            self.map_image.image = card
+            self.map_image.label = label
 
     def _refresh_where(self, compute: bool) -> None:
         """BEV map images, colour bar and faithfulness for the latest answer on this sample.
@@ -801,7 +861,11 @@ class TabUi:
         follow, and also update the chat."""
         session = self.session
         if not session.has_heatmap():
+            with self._stale_lock:
+                self._stale_since = None
+                self._map_card = None
             self.map_image.visible = False
+            self.map_objects.visible = False
             self.ground_dropdown.visible = False
             self.faithfulness.content = "_Ask a question about this sample to see where the model looked._"
             return
@@ -809,18 +873,22 @@ class TabUi:
             return
         compare = session.compare(with_faithfulness=False)
         if compare is not None:
-            self.map_image.image = _compare_card(compare)
-            self.map_image.label = "baseline | distilled (shared scale) and distilled − baseline"
+            self._show_map(
+                _compare_card(compare), "baseline | distilled (shared scale) and distilled − baseline"
+            )
             views = [compare.baseline, compare.distilled]
         else:
             view = session.heatmap(with_faithfulness=False)
             assert view is not None
-            self.map_image.image = _single_card(view)
-            self.map_image.label = f"{view.model_name}: {view.method.value}" + (
-                f", token “{view.token_text.strip()}”" if view.token_text else ", whole answer"
+            self._show_map(
+                _single_card(view),
+                f"{view.model_name}: {view.method.value}"
+                + (f", token “{view.token_text.strip()}”" if view.token_text else ", whole answer"),
             )
             views = [view]
         self.map_image.visible = True
+        self.map_objects.content = _objects_markdown(views)
+        self.map_objects.visible = True
         self.ground_dropdown.visible = compare is not None
         self.faithfulness.content = _faith_markdown(views, pending=True)
         scored = [session.heatmap(v.model_name) for v in views]
@@ -1005,6 +1073,24 @@ def _faith_markdown(views, pending: bool = False) -> str:
         parts.append(f"**{escape_markdown(v.model_name)}** {faith} · {share}")
     parts.append(FAITHFULNESS_HELP)
     return "  \n".join(parts)
+
+
+def _objects_markdown(views: list[HeatmapView]) -> str:
+    """Each shown model's map in words: its top objects' shares of the map's mass, then no object."""
+    lines = []
+    for v in views:
+        shares = mass_shares(v.bev_map, v.grid, v.boxes)
+        lines.append(f"**{escape_markdown(v.model_name)}** on objects: {mass_markdown(shares, v.sectors)}")
+    return "  \n".join(lines)
+
+
+def dimmed(card: np.ndarray) -> np.ndarray:
+    """A map card blended towards grey: the map it shows no longer matches the settings."""
+    return (STALE_KEEP * card.astype(np.float32) + (1 - STALE_KEEP) * STALE_GREY).astype(np.uint8)
+
+
+def stale_caption(method: str, elapsed_s: float) -> str:
+    return f"recomputing {method}… {elapsed_s:.0f} s (the dimmed map is the previous one)"
 
 
 def _single_card(view: HeatmapView) -> np.ndarray:

@@ -66,9 +66,10 @@ from app.replay import (
 from app.report import KeyFramePosition, MapSource, ModelAnswer, ReportEntry, build_report
 from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
-from model.data.geometry import BevGrid
+from model.data.geometry import BevGrid, ViewSectors
 from model.data.nuscenes import NuScenes, SceneInfo
 from model.data.sample import Box3D, DataError, Sample
+from model.data.world.questions import view_sectors
 from model.drive.closed_loop import ClosedLoopConfig
 from model.lm.attribution import AttributionMap, MapMethod
 
@@ -177,6 +178,7 @@ class HeatmapView:
     grid: BevGrid  # the token grid with the encoder's metric extent
     faithfulness: float | None
     bev_share: float  # fraction of the attention/relevance that lands on BEV tokens at all
+    sectors: ViewSectors  # the sample's view sectors, naming each box's direction
     boxes: tuple[Box3D, ...] = ()  # the sample's ground truth (ego frame), outlined on the map
 
 
@@ -724,6 +726,7 @@ class Session:
             share = float(amap.per_token_bev_share[token])
         faith = self._faithfulness(record, qa, method, token, layer_range, bev) if with_faithfulness else None
         vm = self.backend.models.models[name]
+        sample = self.backend.sample(record.result.sample_token)
         return HeatmapView(
             model_name=name,
             method=method,
@@ -734,7 +737,8 @@ class Session:
             grid=vm.bev_grid,
             faithfulness=faith,
             bev_share=share,
-            boxes=tuple(self.backend.sample(record.result.sample_token).boxes),
+            boxes=tuple(sample.boxes),
+            sectors=view_sectors(sample),
         )
 
     def compare(self, with_faithfulness: bool = True) -> CompareView | None:

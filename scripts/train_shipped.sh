@@ -17,6 +17,16 @@ stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished ar
   $PY -m model.train "$name" $D --out "$out" $resume "$@"
 }
 stage detect runs/detect
+# The gate before align: the BEV must already hold what the existence questions ask (the probe or the
+# detection rule above the majority class on val), or the LLM has nothing to read. STAGE_CHECK=warn
+# records the check and goes on.
+if [ ! -f runs/detect/stage_check.json ]; then
+  if ! $PY -m model.eval.stage_check runs/detect --train data/train --val data/val --require \
+      > runs/detect/stage_check.tmp; then
+    [ "${STAGE_CHECK:-require}" = warn ] || { echo "stopped before align (STAGE_CHECK=warn goes on)" >&2; exit 1; }
+  fi
+  mv runs/detect/stage_check.tmp runs/detect/stage_check.json
+fi
 stage align runs/align --init runs/detect
 stage distill runs/distill --init runs/align
 stage plan checkpoints/baseline --init runs/align
