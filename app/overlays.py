@@ -223,13 +223,31 @@ def camera_mosaic(
                     image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
                 tile[:] = image[..., :3]
             if labels:
-                _label(tile, name if image is not None else f"{name} (missing)")
+                _label(tile, name, missing=image is None)
     return mosaic
 
 
-def _label(tile: np.ndarray, text: str) -> None:
-    """Camera name in the tile's top-left corner, white on a dark box so it reads on any image."""
-    font, font_scale, weight = cv2.FONT_HERSHEY_SIMPLEX, max(0.4, tile.shape[0] / 900), 1
+# Label text height as a share of the tile width. The mosaic is always shown three tiles across, so this
+# fixes the label's on-screen size whatever the camera resolution: at 0.085 a mosaic shown 420 px wide
+# (the viewer's camera column) has 12 px labels, and CAM_FRONT_LEFT fills ~85% of its tile's width.
+LABEL_HEIGHT_OF_TILE_WIDTH = 0.085
+
+
+def _label(tile: np.ndarray, text: str, missing: bool = False) -> None:
+    """Camera name in the tile's top-left corner, white on a dark box so it reads on any image; a missing
+    camera also says so in the middle of its (dark) tile."""
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    height = LABEL_HEIGHT_OF_TILE_WIDTH * tile.shape[1]
+    # Strokes ~1/8 of the glyph height: a 1 px stroke on an 800 px tile shrinks to a faint hairline
+    # when the browser scales the mosaic down.
+    weight = max(1, round(height / 8))
+    (_, unit_height), _ = cv2.getTextSize(text, font, 1.0, weight)
+    font_scale = height / unit_height
     (tw, th), base = cv2.getTextSize(text, font, font_scale, weight)
-    cv2.rectangle(tile, (0, 0), (tw + 8, th + base + 8), (0, 0, 0), thickness=-1)
-    cv2.putText(tile, text, (4, th + 4), font, font_scale, (255, 255, 255), weight, cv2.LINE_AA)
+    pad = max(2, th // 4)
+    cv2.rectangle(tile, (0, 0), (tw + 2 * pad, th + base + 2 * pad), (0, 0, 0), thickness=-1)
+    cv2.putText(tile, text, (pad, th + pad), font, font_scale, (255, 255, 255), weight, cv2.LINE_AA)
+    if missing:
+        (mw, mh), _ = cv2.getTextSize("missing", font, font_scale, weight)
+        origin = ((tile.shape[1] - mw) // 2, (tile.shape[0] + mh) // 2)
+        cv2.putText(tile, "missing", origin, font, font_scale, (255, 255, 255), weight, cv2.LINE_AA)

@@ -179,10 +179,16 @@ class TabUi:
             self.ask_info = gui.add_markdown("")
             self.conversation = gui.add_markdown(self.session.conversation_markdown(newest_first=True))
 
-        with gui.add_folder("Display", expand_by_default=False):
+        # Every display toggle in one place; Boxes and Heatmap apply to the cameras and the 3D view alike.
+        with gui.add_folder("Display"):
+            self.show_boxes = gui.add_checkbox("Boxes", True, hint="3D boxes, in the cameras and the 3D view")
+            self.show_heatmap = gui.add_checkbox("Heatmap", True, hint="where the last answer looked")
             # Off by default: the sweep's rings hide the heatmap on the ground.
             self.show_lidar = gui.add_checkbox("LIDAR", False)
             self.show_frustums = gui.add_checkbox("Camera frustums", True)
+            self.top_down_button = gui.add_button(
+                "Top-down view", icon=viser.Icon.ARROW_DOWN, hint="look straight down on the ego car"
+            )
 
         with gui.add_folder("Selected object"):
             self.box_details = gui.add_markdown(NO_BOX)
@@ -250,17 +256,13 @@ class TabUi:
 
         self.export_button = gui.add_button("Export report", icon=viser.Icon.FILE_EXPORT)
 
-        # The six cameras get a panel of their own, floating along the bottom of the 3D view.
+        # The six cameras get a panel of their own, docked (see the placement below).
         self.camera_panel = gui.add_panel()
         with self.camera_panel.add_tab("Cameras", viser.Icon.CAMERA):
             self.mosaic = gui.add_image(np.zeros((2, 3, 3), np.uint8), format="jpeg", jpeg_quality=85)
-            # These two apply to the 3D view as well.
-            self.show_boxes = gui.add_checkbox("Boxes", True, hint="3D boxes, in the cameras and the 3D view")
             self.box_legend = gui.add_markdown(box_legend_markdown())
-            self.show_heatmap = gui.add_checkbox("Heatmap", True, hint="where the last answer looked")
-        self.camera_panel.float(x=15, y=-15, width=640)
 
-        # Where the answer looked: docked left, next to the 3D view whose ground shows the same map.
+        # Where the answer looked: under the cameras, next to the 3D view whose ground shows the same map.
         self.where_panel = gui.add_panel()
         with self.where_panel.add_tab("Where it looked", viser.Icon.EYE):
             self.token_dropdown = gui.add_dropdown("Answer token", [WHOLE_ANSWER], disabled=True)
@@ -281,10 +283,16 @@ class TabUi:
             # The same map in words: each ground-truth object's share of its mass.
             self.map_objects = gui.add_markdown("", visible=False)
 
+        # Three docked columns: cameras over the map on the left, the 3D view in the middle, the controls
+        # on the right. Docked panels never overlap each other or the controls at any window size (a
+        # floating panel has a fixed pixel width and spilled over the controls on a 1280 px laptop), and
+        # the user can still drag the seams. The left column is as wide as the camera labels need
+        # (LABEL_HEIGHT_OF_TILE_WIDTH: 12 px at 420 px); at 1280 px the 3D view keeps 440 px.
         gui.main_panel.dock_right()
-        gui.main_panel.set_width(420)
-        self.where_panel.dock_left()
-        self.where_panel.set_width(300)
+        gui.main_panel.set_width(400)
+        self.camera_panel.dock_left()
+        self.camera_panel.set_width(440)
+        self.where_panel.dock_below(self.camera_panel)
 
         g = self._guard
         self.scene_dropdown.on_update(g(lambda _: self._quiet or self._open_scene(self.scene_dropdown.value)))
@@ -314,6 +322,7 @@ class TabUi:
         self.show_frustums.on_update(
             g(lambda _: self.scene_view.set_cameras_visible(self.show_frustums.value))
         )
+        self.top_down_button.on_click(g(lambda _: self.scene_view.look_from_above()))
         self.export_button.on_click(g(lambda _: self._export()))
         self.ask_about_button.on_click(g(lambda _: self._start_ask_about()))
         self.tag_dropdown.on_update(g(lambda _: self._quiet or self._select_tag(self.tag_dropdown.value)))

@@ -63,6 +63,20 @@ def heatmap_pose(grid: BevGrid, height: float = HEATMAP_HEIGHT_M) -> ImagePose:
     )
 
 
+def top_down_camera(
+    grid: BevGrid, vertical_fov: float, aspect: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Camera (position, look_at) straight above the grid's centre, high enough that the whole grid fits
+    the narrower of the view's two angles, with ego forward pointing up on the screen."""
+    half_extent = max(grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0]) / 2
+    half_angle = math.atan(math.tan(vertical_fov / 2) * min(1.0, aspect))
+    height = half_extent / math.tan(half_angle)
+    cx, cy = sum(grid.x_range) / 2, sum(grid.y_range) / 2
+    # A hair behind the centre: looking exactly along -z leaves "up on the screen" undefined, and this
+    # tilt makes it ego +x.
+    return (cx - 1e-3 * height, cy, height), (cx, cy, 0.0)
+
+
 def describe_box(box: Box3D) -> str:
     """Markdown for the info panel: class, category, attributes, distance, speed, size (all escaped)."""
     cls = box.detection_class or "other"
@@ -294,6 +308,21 @@ class SceneView:
         self._show_cameras = visible
         for frustum in self.frustums.values():
             frustum.visible = visible
+
+    def look_from_above(self) -> None:
+        """Put every viewing camera of this scene straight above the ego, framing the whole BEV grid."""
+        clients = (
+            [self._target]
+            if isinstance(self._target, viser.ClientHandle)
+            else list(self._target.get_clients().values())
+        )
+        for client in clients:
+            camera = client.camera
+            position, look_at = top_down_camera(self._grid, camera.fov, camera.aspect)
+            with client.atomic():
+                camera.up_direction = (0.0, 0.0, 1.0)
+                camera.position = position
+                camera.look_at = look_at  # after position, which moves look_at along with it
 
     def _set_boxes(self, boxes: Sequence[Box3D]) -> None:
         self._boxes = tuple(boxes)

@@ -173,7 +173,7 @@ BENCHES: tuple[Bench, ...] = (
         script="viewer.py",
         # The devkit comparison is the overlays bench; the viewer's copy of it would only repeat it.
         args=("--skip-overlays",),
-        quick_args=("--skip-overlays", "--switches", "2"),
+        quick_args=("--skip-overlays", "--switches", "2", "--replays", "1"),
         repeats_flag="--questions",
         repeats=3,
         medians="sample switches: medians over `--switches` samples (cold, default 10) and two passes "
@@ -192,6 +192,8 @@ BENCHES: tuple[Bench, ...] = (
                 ("question_ms", "sample_0", "follow_up_answer_and_heatmap_median_ms"),
                 "ms",
             ),
+            Headline("counterfactual round trip", ("counterfactual_s", "median_s"), "s"),
+            Headline("closed-loop replay, both planners", ("closed_loop_replay_s", "median_s"), "s"),
         ),
     ),
     Bench(

@@ -14,6 +14,9 @@
   re-encode with the history rule, re-ask the distilled model a short question): median seconds, with
   the render and the re-encode + answer parts, after one warm-up edit (world rebuild, renderer caches).
   Goal ≤ 4 s.
+- ``closed_loop_replay_s``: Run scenario through ``Session.run_scenario``: both planners drive a
+  stationary-hazard scenario (a fresh jitter seed per run, so nothing is cached), median seconds and
+  per model; ``cached_ms`` is a second look at a finished scenario.
 - ``question_ms``: question -> answer + heatmap through ``Session.ask`` for the first question on a
   sample (BEV encoding + prefix prefill + answer) and follow-ups (cached prefix), with and without the
   faithfulness check. Goal: follow-up ≤ 1.5 s.
@@ -51,6 +54,7 @@ def main() -> None:
     parser.add_argument("--switches", type=int, default=10, help="sample switches timed")
     parser.add_argument("--questions", type=int, default=3, help="follow-up questions timed per variant")
     parser.add_argument("--counterfactuals", type=int, default=3, help="counterfactual round trips timed")
+    parser.add_argument("--replays", type=int, default=2, help="closed-loop scenarios timed (Run scenario)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--skip-overlays", action="store_true", help="leave out the devkit comparison")
     parser.add_argument("--json-out", type=Path, help="also write the JSON object to this file")
@@ -71,6 +75,7 @@ def main() -> None:
             # Questions first: the switch timing's tab encodes samples ahead, which would warm the cache.
             "question_ms": _time_questions(backend, args.questions),
             "counterfactual_s": _time_counterfactuals(backend, args.counterfactuals),
+            "closed_loop_replay_s": _time_replays(backend, args.replays),
             "sample_switch_ms": _time_switches(backend, args.switches),
         }
     finally:
@@ -206,6 +211,30 @@ def _time_counterfactuals(backend, runs: int) -> dict:
         "median_s": round(statistics.median(totals), 2),
         "render_median_s": round(statistics.median(renders), 2),
         "encode_and_answer_median_s": round(statistics.median(answers), 2),
+    }
+
+
+def _time_replays(backend, runs: int) -> dict:
+    """``Session.run_scenario`` (what Run scenario starts): both planners drive a stationary-hazard
+    scenario, a new jitter seed each time so the replay cache never answers; then a cached second look."""
+    session = backend.new_session()
+    if session.replay_unavailable() is not None:
+        return {"skipped": session.replay_unavailable()}
+    totals, per_model = [], {}
+    for seed in range(runs):
+        t0 = time.perf_counter()
+        replay = session.run_scenario("stationary", 0, 100 + seed)
+        totals.append(time.perf_counter() - t0)
+        for name, run in replay.runs.items():
+            per_model.setdefault(name, []).append(run.seconds)
+    t0 = time.perf_counter()
+    session.run_scenario("stationary", 0, 100)
+    cached = time.perf_counter() - t0
+    return {
+        "runs": len(totals),
+        "median_s": round(statistics.median(totals), 2),
+        "per_model_median_s": {n: round(statistics.median(v), 2) for n, v in per_model.items()},
+        "cached_ms": round(cached * 1e3, 1),
     }
 
 
