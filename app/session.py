@@ -81,6 +81,9 @@ MAX_LIVE_TURNS = 8  # turns whose full attention tensors are kept for token / la
 ANSWER_TIMEOUT_S = 900.0  # a generous bound: a first SmolLM2 question on a busy CPU takes seconds
 
 
+TURN_LABEL_CHARS = 60  # question text in a "Go to turn" label; the number keeps labels unique
+
+
 class SessionError(ValueError):
     """Bad input from the user (unknown scene, sample out of range, ...); the message says what."""
 
@@ -439,6 +442,9 @@ class Session:
         self._tokens: list[str] = []
         self._index = 0
         self._records: list[_TurnRecord] = []
+        # The turn "Go to turn" brought back: its maps are shown on its key frame, over any later turn
+        # there, until the next question or frame change.
+        self._pinned: _TurnRecord | None = None
         self._asking = False
         self._lock = threading.RLock()
         # -- probes: the selected box and the counterfactual, both of the sample they were made on
@@ -474,7 +480,7 @@ class Session:
             raise SessionError(f"scene {name} has no samples")
         with self._lock:
             self._scene, self._tokens, self._index = scene, tokens, 0
-            self.token = None
+            self.token, self._pinned = None, None
         return self.view()
 
     def select_sample(self, index: int) -> SampleView:
@@ -485,7 +491,7 @@ class Session:
             if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(self._tokens):
                 raise SessionError(f"sample index {_shown(index)} is outside 0..{len(self._tokens) - 1}")
             self._index = index
-            self.token = None
+            self.token, self._pinned = None, None
         return self.view()
 
     def view(self) -> SampleView:
@@ -636,6 +642,7 @@ class Session:
                 if a.qa.faithfulness is not None:
                     record.faith[self._default_faith_key(a.model_name)] = a.qa.faithfulness.score
             self._records.append(record)
+            self._pinned = None
             for old in self._records[:-MAX_LIVE_TURNS]:
                 if old.live:  # the attention tensors are most of a turn's memory (MBs with SmolLM2)
                     old.live, old.maps, old.result = False, {}, _without_attention(old.result)
@@ -660,6 +667,35 @@ class Session:
             )
         return result
 
+    def turn_options(self) -> list[str]:
+        """One label per asked turn, newest first, numbered as asked: "3. scene-0001 · key frame 4: Is …"."""
+        with self._lock:
+            turns = [(r.turn_index, self.conversation.turns[r.turn_index]) for r in self._records]
+        labels = []
+        for index, turn in reversed(turns):
+            question = " ".join(safe_text(turn.question).split())
+            short = question if len(question) <= TURN_LABEL_CHARS else question[: TURN_LABEL_CHARS - 1] + "…"
+            labels.append(f"{index + 1}. {turn.where}: {short}")
+        return labels
+
+    def go_to_turn(self, number: int) -> SampleView:
+        """Show the key frame turn ``number`` (1-based, as :meth:`turn_options` numbers it) was asked
+        about, with that turn's maps (its attention is gone once it is older than MAX_LIVE_TURNS)."""
+        with self._lock:
+            record = next((r for r in self._records if r.turn_index == number - 1), None)
+        if record is None:
+            raise SessionError(f"there is no turn {_shown(number)} in this tab")
+        scene = self.backend.scene(record.scene_name)
+        tokens = self.backend.scene_samples(scene)
+        token = record.result.sample_token
+        if token not in tokens:
+            raise SessionError(f"turn {number}'s key frame is no longer in scene {record.scene_name}")
+        self.open_scene(record.scene_name)
+        view = self.select_sample(tokens.index(token))
+        with self._lock:
+            self._pinned = record
+        return view
+
     @property
     def last_turn(self) -> TurnResult | None:
         with self._lock:
@@ -675,9 +711,13 @@ class Session:
     # -- where it looked ------------------------------------------------------------------------
 
     def _current_record(self) -> _TurnRecord | None:
-        """The latest turn asked about the shown sample (maps of other samples do not apply here)."""
+        """The turn brought back by :meth:`go_to_turn`, else the latest turn asked about the shown sample
+        (maps of other samples do not apply here)."""
         token = self.sample_token
         with self._lock:
+            pinned = self._pinned
+            if pinned is not None and pinned.result.sample_token == token:
+                return pinned if pinned.live else None
             for record in reversed(self._records):
                 if record.result.sample_token == token:
                     return record if record.live else None

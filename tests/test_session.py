@@ -610,3 +610,30 @@ def test_every_turn_names_its_scene_and_key_frame(backend, split):
     assert turns == [f"{split.scene_names[0]} · key frame 1", f"{split.scene_names[0]} · key frame 2"]
     md = session.conversation_markdown()
     assert md.index("key frame 1") < md.index("key frame 2")  # each tag above its own question
+
+
+def test_go_to_turn_brings_back_its_key_frame_and_its_maps(backend, split):
+    session = backend.new_session()
+    first, second = split.scene_names[0], split.scene_names[1]
+    session.open_scene(first)
+    session.set_model_choice(ModelChoice.DISTILLED)
+    assert session.ask("Is the road clear?").ok  # turn 1: first scene, key frame 1
+    session.select_sample(2)
+    assert session.ask("Is there a car to the front of the ego car?").ok  # turn 2: key frame 3
+    turn2_map = session.heatmap(with_faithfulness=False).bev_map.copy()
+    assert session.ask("Is the road clear?").ok  # turn 3: same key frame, a different question
+    session.open_scene(second)
+    labels = session.turn_options()
+    assert [label.split(".", 1)[0] for label in labels] == ["3", "2", "1"]  # newest first
+    assert labels[1].startswith(f"2. {first} · key frame 3: Is there a car")
+    # Turn 2 is not the latest on its key frame, yet its own map comes back with its frame.
+    view = session.go_to_turn(2)
+    assert (view.scene.name, view.index) == (first, 2)
+    assert np.array_equal(session.heatmap(with_faithfulness=False).bev_map, turn2_map)
+    assert session.last_turn.question.startswith("Is the road")  # the chat itself is unchanged
+    # A frame change lets go of it: back on that frame, the latest turn's map shows again.
+    session.select_sample(1)
+    session.select_sample(2)
+    assert not np.array_equal(session.heatmap(with_faithfulness=False).bev_map, turn2_map)
+    with pytest.raises(SessionError, match="no turn 9"):
+        session.go_to_turn(9)
