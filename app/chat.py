@@ -29,8 +29,9 @@ _WORD_JOINER = "\u2060"
 # What a first-time viewer sees, and what the two models are (phrased from checkpoints/*/MODEL_CARD.md
 # and model/train/stages.py).
 FIRST_LOOK_MARKDOWN = (
-    "_The cameras (bottom) and the 3D view show one key frame with its ground-truth boxes; ask a question "
-    "here, and **Where it looked** (left) shows where in the bird's-eye view (BEV) the answer looked._  \n"
+    "_The cameras (top left) and the 3D view show one key frame with its ground-truth boxes; ask a question "
+    "here, and **Where it looked** (below the cameras) shows where in the bird's-eye view (BEV) the answer "
+    "looked._  \n"
     "_**baseline**: a BEV encoder trained for detection only, with the projector into the frozen LLM "
     "aligned on top. **distilled**: the same encoder trained further through the frozen LLM's answer "
     "loss plus detection (semantic distillation)._"

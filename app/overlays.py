@@ -228,8 +228,9 @@ def camera_mosaic(
 
 
 # Label text height as a share of the tile width. The mosaic is always shown three tiles across, so this
-# fixes the label's on-screen size whatever the camera resolution: at 0.085 a mosaic shown 420 px wide
-# (the viewer's camera column) has 12 px labels, and CAM_FRONT_LEFT fills ~85% of its tile's width.
+# fixes the label's on-screen size whatever the camera resolution: at 0.085 a mosaic shown 430 px wide
+# (the viewer's camera column) has 12 px labels, and the longest name, CAM_FRONT_RIGHT, fills ~95% of
+# its tile's width.
 LABEL_HEIGHT_OF_TILE_WIDTH = 0.085
 
 

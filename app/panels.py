@@ -79,6 +79,8 @@ log = logging.getLogger(__name__)
 PLAY_INTERVAL_S = 0.5  # nuScenes key frames are 2 Hz: play at recorded speed
 WHOLE_ANSWER = "whole answer"
 NO_BOX = "_Click a box (or a camera image in the 3D view)._"
+NO_TURNS = "— no turns yet —"
+PICK_TURN = "— pick a turn to go back to —"
 GROUND_LABELS = {
     GroundMap.DIFFERENCE: "difference (distilled − baseline)",
     GroundMap.BASELINE: "baseline",
@@ -88,8 +90,9 @@ BRAND_RGB = (44, 110, 190)
 REPLAY_RGB = {BASELINE: (230, 140, 30), DISTILLED: BRAND_RGB}  # each model's path, marker and speed
 HAZARD_RGB = (200, 30, 30)
 PENDING_CHARS = 300  # of the question being answered, echoed above the progress bar
-STALE_TICK_S = 1.0  # how often a stale map's caption updates its elapsed time
+STALE_TICK_S = 1.0  # how often a stale map's banner updates its elapsed time
 STALE_GREY, STALE_KEEP = 150, 0.4  # a stale map is blended towards this grey, keeping this much of it
+STALE_FAILED = "new map failed: see the status line"
 
 
 class TabUi:
@@ -125,8 +128,8 @@ class TabUi:
         self._tags: list[TagLink] = []
         self._drivelm_choices: list[QuestionChoice] = []  # the shown key frame's, unfiltered
         self._replay_thread: threading.Thread | None = None
-        # While new maps compute the shown card is dimmed and its caption ticks the elapsed time; the
-        # lock keeps the ticker from writing its caption over the new map's.
+        # While new maps compute the shown card is dimmed under a banner that ticks the elapsed time;
+        # the lock keeps the ticker from drawing a stale card over the new map.
         self._map_card: np.ndarray | None = None  # the card last drawn, undimmed
         self._stale_lock = threading.Lock()
         self._stale_since: float | None = None  # time.monotonic() the awaited recompute began
@@ -145,6 +148,16 @@ class TabUi:
         gui.configure_theme(
             control_width="large", dark_mode=False, show_share_button=False, brand_color=BRAND_RGB
         )
+        # Three docked columns: cameras over the map on the left, the 3D view in the middle, the controls
+        # on the right. Docked panels never overlap each other or the controls at any window size (a
+        # floating panel has a fixed pixel width and spilled over the controls on a 1280 px laptop), and
+        # the user can still drag the seams. The left column is as wide as the camera labels need
+        # (LABEL_HEIGHT_OF_TILE_WIDTH: 12 px with the mosaic shown 430 px wide, the column less its
+        # padding); at 1280 px the 3D view keeps 420 px. Each panel is placed before it gets content:
+        # placing it later remounts the content in the browser, and an image remounted while loading
+        # fails there (its blob URL is already revoked).
+        gui.main_panel.dock_right()
+        gui.main_panel.set_width(400)
         gui.set_panel_label("BEVLM Viewer")
         self.status = gui.add_markdown("")
 
@@ -177,6 +190,12 @@ class TabUi:
             self.progress = gui.add_progress_bar(100.0, animated=True, visible=False)
             self.progress_text = gui.add_markdown("", visible=False)
             self.ask_info = gui.add_markdown("")
+            self.turn_dropdown = gui.add_dropdown(
+                "Go to turn",
+                [NO_TURNS],
+                disabled=True,
+                hint="back to the key frame a turn asked about, with its maps",
+            )
             self.conversation = gui.add_markdown(self.session.conversation_markdown(newest_first=True))
 
         # Every display toggle in one place; Boxes and Heatmap apply to the cameras and the 3D view alike.
@@ -256,14 +275,17 @@ class TabUi:
 
         self.export_button = gui.add_button("Export report", icon=viser.Icon.FILE_EXPORT)
 
-        # The six cameras get a panel of their own, docked (see the placement below).
+        # The six cameras: the top of the left column.
         self.camera_panel = gui.add_panel()
+        self.camera_panel.dock_left()
+        self.camera_panel.set_width(460)
         with self.camera_panel.add_tab("Cameras", viser.Icon.CAMERA):
             self.mosaic = gui.add_image(np.zeros((2, 3, 3), np.uint8), format="jpeg", jpeg_quality=85)
             self.box_legend = gui.add_markdown(box_legend_markdown())
 
         # Where the answer looked: under the cameras, next to the 3D view whose ground shows the same map.
         self.where_panel = gui.add_panel()
+        self.where_panel.dock_below(self.camera_panel)
         with self.where_panel.add_tab("Where it looked", viser.Icon.EYE):
             self.token_dropdown = gui.add_dropdown("Answer token", [WHOLE_ANSWER], disabled=True)
             self.method_dropdown = gui.add_dropdown("Method", [m.value for m in MapMethod])
@@ -283,17 +305,6 @@ class TabUi:
             # The same map in words: each ground-truth object's share of its mass.
             self.map_objects = gui.add_markdown("", visible=False)
 
-        # Three docked columns: cameras over the map on the left, the 3D view in the middle, the controls
-        # on the right. Docked panels never overlap each other or the controls at any window size (a
-        # floating panel has a fixed pixel width and spilled over the controls on a 1280 px laptop), and
-        # the user can still drag the seams. The left column is as wide as the camera labels need
-        # (LABEL_HEIGHT_OF_TILE_WIDTH: 12 px at 420 px); at 1280 px the 3D view keeps 440 px.
-        gui.main_panel.dock_right()
-        gui.main_panel.set_width(400)
-        self.camera_panel.dock_left()
-        self.camera_panel.set_width(440)
-        self.where_panel.dock_below(self.camera_panel)
-
         g = self._guard
         self.scene_dropdown.on_update(g(lambda _: self._quiet or self._open_scene(self.scene_dropdown.value)))
         self.sample_slider.on_update(
@@ -304,6 +315,7 @@ class TabUi:
         self.drivelm_dropdown.on_update(
             g(lambda _: self._quiet or self._pick_drivelm(self.drivelm_dropdown.value))
         )
+        self.turn_dropdown.on_update(g(lambda _: self._quiet or self._go_to_turn(self.turn_dropdown.value)))
         # On the refresh thread, so a filter and a frame change rewrite the dropdown in the order they came.
         self.drivelm_category.on_update(g(lambda _: self._quiet or self._in_background(self._filter_drivelm)))
         self.drivelm_search.on_update(g(lambda _: self._quiet or self._in_background(self._filter_drivelm)))
@@ -398,6 +410,26 @@ class TabUi:
     def _select_sample(self, index: int) -> None:
         self.session.select_sample(index)
         self._request_show()
+
+    def _go_to_turn(self, option: str) -> None:
+        number = _turn_number(option)
+        if number is None:
+            return
+        view = self.session.go_to_turn(number)
+        with self._quietly():
+            self.scene_dropdown.value = view.scene.name
+            self.sample_slider.max = max(2, view.count)
+            self.sample_slider.disabled = view.count < 2
+            self.sample_slider.value = view.index + 1
+        self._request_show()
+
+    def _refresh_turns(self) -> None:
+        """The Go to turn list after a question: every turn, newest first, none selected."""
+        options = self.session.turn_options()
+        with self._quietly():
+            self.turn_dropdown.options = [PICK_TURN, *options] if options else [NO_TURNS]
+            self.turn_dropdown.value = self.turn_dropdown.options[0]
+            self.turn_dropdown.disabled = not options
 
     def _request_show(self) -> None:
         """Redraw the selected sample on the refresh thread. Requests coalesce: dragging the slider
@@ -763,6 +795,7 @@ class TabUi:
     def _answered(self, result: TurnResult) -> None:
         """The chat, timing and maps after a question (typed or Ask about it)."""
         self.conversation.content = self.session.conversation_markdown(newest_first=True)
+        self._refresh_turns()
         if result.status is not TurnStatus.OK:
             self._say(result.message)
             return
@@ -807,7 +840,7 @@ class TabUi:
 
     def _recompute(self) -> None:
         """Maps for new settings: rollout / relevancy / faithfulness may take the worker seconds. Until
-        the new map is drawn the old one stays up, dimmed, with the time waited in its caption."""
+        the new map is drawn the old one stays up, dimmed, with the time waited on a banner."""
         self.faithfulness.content = "_computing…_"
         ticket = self._mark_stale()
 
@@ -821,15 +854,15 @@ class TabUi:
         self._in_background(job)
 
     def _mark_stale(self) -> float | None:
-        """Dim the shown map and start ticking its caption; returns the marking's ticket (its start), or
-        None when no map is shown. A later change's marking replaces an earlier one's."""
+        """Dim the shown map and start ticking the time waited into its banner; returns the marking's
+        ticket (its start), or None when no map is shown. A later change's marking replaces an earlier
+        one's. The label keeps describing the shown (old) map: it is still true of it."""
         if self._map_card is None or not self.map_image.visible:
             return None
         with self._stale_lock:
             self._stale_since = time.monotonic()
             self._stale_method = self.session.method.value
-            self.map_image.image = dimmed(self._map_card)
-            self.map_image.label = stale_caption(self._stale_method, 0.0)
+            self.map_image.image = stale_card(self._map_card, stale_caption(self._stale_method, 0.0))
             if self._stale_ticker is None:
                 self._stale_ticker = threading.Thread(
                     target=self._tick_stale, name="bevlm-stale", daemon=True
@@ -843,7 +876,8 @@ class TabUi:
                 if self._stale_since is None:
                     self._stale_ticker = None
                     return
-                self.map_image.label = stale_caption(self._stale_method, time.monotonic() - self._stale_since)
+                elapsed = time.monotonic() - self._stale_since
+                self.map_image.image = stale_card(self._map_card, stale_caption(self._stale_method, elapsed))
 
     def _end_stale(self, ticket: float | None) -> None:
         """The recompute of ``ticket`` is over. Had it drawn a map, ``_show_map`` ended the marking; so a
@@ -852,7 +886,7 @@ class TabUi:
             if ticket is None or self._stale_since != ticket:
                 return
             self._stale_since = None
-            self.map_image.label = "previous map, dimmed: the new one failed (see the status line)"
+            self.map_image.image = stale_card(self._map_card, STALE_FAILED)
 
     def _show_map(self, card: np.ndarray, label: str) -> None:
         """A freshly computed map card: it ends any stale marking (under the lock: no tick after it)."""
@@ -1066,6 +1100,12 @@ def _secs(seconds: float) -> str:
     return f"{seconds:.1f} s" if seconds >= 1.0 else f"{seconds * 1e3:.0f} ms"
 
 
+def _turn_number(option: str) -> int | None:
+    """The turn number of a Go to turn label ("3. scene-0001 · key frame 4: …"); None for a placeholder."""
+    head = option.split(".", 1)[0]
+    return int(head) if head.isdigit() else None
+
+
 def _token_option(i: int, token: str) -> str:
     shown = safe_text(token.replace("\n", "⏎")).strip() or "␣"
     return f"{i + 1}. {shown}"
@@ -1093,13 +1133,18 @@ def _objects_markdown(views: list[HeatmapView]) -> str:
     return "  \n".join(lines)
 
 
-def dimmed(card: np.ndarray) -> np.ndarray:
-    """A map card blended towards grey: the map it shows no longer matches the settings."""
-    return (STALE_KEEP * card.astype(np.float32) + (1 - STALE_KEEP) * STALE_GREY).astype(np.uint8)
+def stale_card(card: np.ndarray, caption: str) -> np.ndarray:
+    """A map card that no longer matches the settings: blended towards grey, ``caption`` on a banner
+    across its top (drawn over the card, so the panel keeps its size)."""
+    image = (STALE_KEEP * card.astype(np.float32) + (1 - STALE_KEEP) * STALE_GREY).astype(np.uint8)
+    image[:CAPTION_PX] = 255
+    cv2.putText(image, caption, (4, 18), _FONT, 0.5, (180, 40, 40), 1, cv2.LINE_AA)
+    return image
 
 
 def stale_caption(method: str, elapsed_s: float) -> str:
-    return f"recomputing {method}… {elapsed_s:.0f} s (the dimmed map is the previous one)"
+    # ASCII "...": OpenCV's Hershey fonts draw no "…".
+    return f"recomputing {method}... {elapsed_s:.0f} s"
 
 
 def _single_card(view: HeatmapView) -> np.ndarray:

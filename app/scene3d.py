@@ -66,15 +66,14 @@ def heatmap_pose(grid: BevGrid, height: float = HEATMAP_HEIGHT_M) -> ImagePose:
 def top_down_camera(
     grid: BevGrid, vertical_fov: float, aspect: float
 ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """Camera (position, look_at) straight above the grid's centre, high enough that the whole grid fits
-    the narrower of the view's two angles, with ego forward pointing up on the screen."""
-    half_extent = max(grid.x_range[1] - grid.x_range[0], grid.y_range[1] - grid.y_range[0]) / 2
+    """Camera (position, look_at) straight above the ego (the scene's origin), high enough that the whole
+    grid fits the narrower of the view's two angles, with ego forward pointing up on the screen."""
+    half_extent = max(abs(v) for v in (*grid.x_range, *grid.y_range))
     half_angle = math.atan(math.tan(vertical_fov / 2) * min(1.0, aspect))
     height = half_extent / math.tan(half_angle)
-    cx, cy = sum(grid.x_range) / 2, sum(grid.y_range) / 2
-    # A hair behind the centre: looking exactly along -z leaves "up on the screen" undefined, and this
-    # tilt makes it ego +x.
-    return (cx - 1e-3 * height, cy, height), (cx, cy, 0.0)
+    # A hair behind the ego: looking exactly along -z leaves "up on the screen" undefined, and this tilt
+    # makes it ego +x.
+    return (-1e-3 * height, 0.0, height), (0.0, 0.0, 0.0)
 
 
 def describe_box(box: Box3D) -> str:

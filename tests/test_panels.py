@@ -202,3 +202,17 @@ def test_play_advances_samples(ui):
     wait_for(lambda: ui.session.index == 2, timeout=20)
     wait_for(lambda: ui.play_button.label == "Play", timeout=20)  # stops at the end of the scene
     assert ui.sample_slider.value == 3
+
+
+def test_go_to_turn_returns_to_its_key_frame_and_maps(ui):
+    ui.sample_slider.value = 1
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True
+    wait_for(lambda: not ui.turn_dropdown.disabled)
+    label = ui.turn_dropdown.options[1]  # newest first, after the placeholder
+    assert "key frame 1: Is the road clear?" in label
+    ui.sample_slider.value = 2
+    wait_for(lambda: ui.token_dropdown.disabled)  # nothing asked on this frame
+    ui.turn_dropdown.value = label
+    wait_for(lambda: ui.sample_slider.value == 1 and not ui.token_dropdown.disabled and ui.map_image.visible)
+    assert ui.session.index == 0
