@@ -14,6 +14,9 @@
   re-encode with the history rule, re-ask the distilled model a short question): median seconds, with
   the render and the re-encode + answer parts, after one warm-up edit (world rebuild, renderer caches).
   Goal ≤ 4 s.
+- ``maps_s``: after an answer, each method's first whole-answer map (``rollout_s``, ``relevancy_s``,
+  ``tam_s``), a switch to another answer token on the default method (``token_switch_s``) and the
+  faithfulness score (``faithfulness_s``), medians. Goal ≤ 3 s each.
 - ``closed_loop_replay_s``: Run scenario through ``Session.run_scenario``: both planners drive a
   stationary-hazard scenario (a fresh jitter seed per run, so nothing is cached), median seconds and
   per model; ``cached_ms`` is a second look at a finished scenario.
@@ -74,6 +77,7 @@ def main() -> None:
             "startup_s": round(load_s, 2),
             # Questions first: the switch timing's tab encodes samples ahead, which would warm the cache.
             "question_ms": _time_questions(backend, args.questions),
+            "maps_s": _time_maps(backend, args.questions),
             "counterfactual_s": _time_counterfactuals(backend, args.counterfactuals),
             "closed_loop_replay_s": _time_replays(backend, args.replays),
             "sample_switch_ms": _time_switches(backend, args.switches),
@@ -183,6 +187,36 @@ def _time_questions(backend, follow_ups: int) -> dict:
             "answer_tokens": tokens,
         }
     return out
+
+
+def _time_maps(backend, runs: int) -> dict:
+    """What a user waits for after an answer: each method's map of the whole answer the first time it is
+    asked (``rollout_s``, ``relevancy_s``, ``tam_s``), a switch to another answer token (``token_switch_s``)
+    and the faithfulness score of the default map (``faithfulness_s``), through ``Session.heatmap`` as
+    the panel calls it; medians over ``runs`` fresh answers."""
+    from model.lm.attribution import MapMethod
+
+    session = backend.new_session()
+    session.open_scene(backend.scene_names()[0])
+    session.set_model_choice("distilled")
+    times: dict[str, list[float]] = {}
+
+    def timed(key: str, **kwargs) -> None:
+        t0 = time.perf_counter()
+        if session.heatmap(**kwargs) is None:
+            raise RuntimeError(f"no map for {key}")
+        times.setdefault(key, []).append(time.perf_counter() - t0)
+
+    for i in range(runs):
+        session.select_sample(i % session.num_samples)
+        result = session.ask(QUESTIONS[1], with_faithfulness=False)  # an open answer: several tokens
+        if not result.ok:
+            raise RuntimeError(f"question failed: {result.message}")
+        timed("faithfulness_s", with_faithfulness=True)
+        for method in (MapMethod.ROLLOUT, MapMethod.RELEVANCY, MapMethod.TAM):
+            timed(f"{method.value}_s", method=method, with_faithfulness=False)
+        timed("token_switch_s", token=min(1, len(session.answer_tokens()) - 1), with_faithfulness=False)
+    return {key: round(statistics.median(v), 2) for key, v in times.items()} | {"runs": runs}
 
 
 def _time_counterfactuals(backend, runs: int) -> dict:
