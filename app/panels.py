@@ -122,6 +122,7 @@ class TabUi:
             grid,
             on_box_click=lambda box, _client: self._guard(self.show_box_details)(box),
             on_frustum_click=lambda camera, pixel: self._guard(self._frustum_clicked)(camera, pixel),
+            world=None if isinstance(backend.world, str) else backend.world,
         )
         self._probe_thread: threading.Thread | None = None
         self._move_armed = False  # the next click on the ground moves the selected object there
@@ -205,6 +206,13 @@ class TabUi:
             # Off by default: the sweep's rings hide the heatmap on the ground.
             self.show_lidar = gui.add_checkbox("LIDAR", False)
             self.show_frustums = gui.add_checkbox("Camera frustums", True)
+            generated = not isinstance(self.backend.world, str)
+            self.show_world = gui.add_checkbox(
+                "World", generated, disabled=not generated,
+                hint="the generated world in the 3D view: road, lane lines, buildings and each object's "
+                "class mesh (boxes become outlines)" if generated
+                else "a recorded (nuScenes) dataroot has no generated world to draw: the 3D view shows boxes",
+            )  # fmt: skip
             self.top_down_button = gui.add_button(
                 "Top-down view", icon=viser.Icon.ARROW_DOWN, hint="look straight down on the ego car"
             )
@@ -334,6 +342,7 @@ class TabUi:
         self.show_frustums.on_update(
             g(lambda _: self.scene_view.set_cameras_visible(self.show_frustums.value))
         )
+        self.show_world.on_update(g(lambda _: self.scene_view.set_world_visible(self.show_world.value)))
         self.top_down_button.on_click(g(lambda _: self.scene_view.look_from_above()))
         self.export_button.on_click(g(lambda _: self._export()))
         self.ask_about_button.on_click(g(lambda _: self._start_ask_about()))

@@ -119,8 +119,9 @@ class GeneratedWorld:
             index[s.name] = int(number)
         return GeneratedWorld(config, index)
 
-    def frame(self, sample: Sample) -> WorldFrame:
-        """The world of ``sample``, checked against its tables (ProbeError when it does not match)."""
+    def scene(self, sample: Sample) -> Scene:
+        """The rebuilt scene of ``sample``, checked against its scene name, key-frame time and ego pose
+        (ProbeError when they do not match); its boxes are not checked (``frame`` does)."""
         index = self._scene_index.get(sample.scene_name)
         if index is None:
             raise ProbeError(f"scene {sample.scene_name} is not one the generator made")
@@ -129,15 +130,25 @@ class GeneratedWorld:
             if scene is None:
                 scene = build_scene(self.config, index)
                 self._scenes[index] = scene
-        mismatch = (
+        if (
+            scene.name != sample.scene_name
+            or sample.timestamp not in scene.key_frame_times(KEY_FRAME_HZ)
+            or np.abs(scene.ego_pose(sample.timestamp) - sample.T_global_from_ego).max() > POSE_MATCH
+        ):
+            raise ProbeError(self._mismatch(sample))
+        return scene
+
+    def _mismatch(self, sample: Sample) -> str:
+        return (
             f"scene {sample.scene_name} does not match the world rebuilt from split "
             f"{self.config.split!r} with seed {self.config.seed}, so it cannot be re-rendered"
         )
-        if scene.name != sample.scene_name or sample.timestamp not in scene.key_frame_times(KEY_FRAME_HZ):
-            raise ProbeError(mismatch)
+
+    def frame(self, sample: Sample) -> WorldFrame:
+        """The world of ``sample``, checked against its tables (ProbeError when it does not match)."""
+        scene = self.scene(sample)
+        mismatch = self._mismatch(sample)
         state = scene.state_at(sample.timestamp)
-        if np.abs(state.T_global_from_ego - sample.T_global_from_ego).max() > POSE_MATCH:
-            raise ProbeError(mismatch)
         for name, cam in self._rig.items():
             view = sample.cameras.get(name)
             if view is None or (view.width, view.height) != (cam.width, cam.height):

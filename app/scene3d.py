@@ -3,6 +3,10 @@
 The scene frame *is* the ego frame of the shown sample (x forward, y left, z up), so switching samples
 moves the world around a fixed car. Nodes are created once and updated in place when the sample
 changes; all boxes of a sample are one batched mesh (one node, not one per box).
+
+A generated world is drawn too (``app.world3d``): its static layout as three meshes in the global
+frame under one parent node, re-posed from ``T_ego_from_global`` on every key frame and uploaded once
+per scene, and its objects as one batched mesh per class, with the boxes as wireframes around them.
 """
 
 from __future__ import annotations
@@ -19,13 +23,15 @@ import viser
 from app.chat import escape_markdown
 from app.heatmap import TURBO
 from app.overlays import box_color
-from app.probes import frustum_click_pixel, pick_box
+from app.probes import GeneratedWorld, ProbeError, frustum_click_pixel, pick_box
+from app.world3d import class_key, class_mesh, world_glbs
 from model.data.geometry import (
     BOX_EDGES,
     EGO_CENTER_X,
     EGO_SIZE_LWH,
     BevGrid,
     box_corners,
+    invert_transform,
     matrix_to_quat,
     yaw_to_quat,
 )
@@ -40,6 +46,15 @@ _R_EGO_FROM_BEV_IMAGE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0,
 
 MAX_LIDAR_POINTS = 60_000  # a nuScenes sweep has ~35k; more only slows the browser
 HEATMAP_HEIGHT_M = 0.03  # just above the ground grid, so the texture never z-fights with it
+
+
+@dataclass(frozen=True)
+class ShownWorld:
+    """The generated world of the shown sample: its scene's layer GLBs and where the scene frame is."""
+
+    scene_name: str
+    layer_glbs: Mapping[str, bytes]  # layer name -> GLB, global frame
+    T_ego_from_global: np.ndarray  # (4, 4)
 
 
 @dataclass(frozen=True)
@@ -120,6 +135,7 @@ class SceneView:
         on_frustum_click: FrustumClickCallback | None = None,
         frustum_image_width: int = 320,
         root: str = "/bevlm",
+        world: GeneratedWorld | None = None,
     ) -> None:
         self._target = target
         self._scene = target.scene
@@ -133,6 +149,12 @@ class SceneView:
         self._has_heatmap = False
         self._has_lidar = False
         self._show_boxes = self._show_heatmap = self._show_lidar = self._show_cameras = True
+        self._generated = world  # None: a recorded dataroot, boxes only
+        self._world_scene: str | None = None  # the scene whose layers the world nodes hold
+        self._has_world = False  # the shown sample's world is drawn (it matched its rebuild)
+        self._show_world = world is not None
+        # Per class mesh: the shown boxes it draws, in its instance order (a click's instance index).
+        self._object_boxes: dict[str, tuple[Box3D, ...]] = {}
 
         scene = self._scene
         scene.set_up_direction("+z")
@@ -167,6 +189,10 @@ class SceneView:
             visible=False,
         )
         self.boxes.on_click(self._handle_box_click)
+        # The generated world's static layers hang under this node, which carries T_ego_from_global.
+        self.world = scene.add_frame(f"{self._root}/world", show_axes=False, visible=False)
+        self.world_layers: dict[str, viser.GlbHandle] = {}  # created with the first scene shown
+        self.objects: dict[str, viser.BatchedGlbHandle] = {}  # class key -> mesh, created when first seen
         # One line per box from the top centre to the front edge: the heading at a glance.
         self.headings = scene.add_line_segments(
             f"{self._root}/headings", np.zeros((1, 2, 3)), (255, 255, 255), thickness=0.08, visible=False
@@ -224,8 +250,11 @@ class SceneView:
         """Show ``sample``: boxes, camera frustums with ``images`` (loaded from disk when None; may carry
         overlays), its LIDAR sweep when it has one, and the heatmap (hidden when None)."""
         lidar_ego = sample.load_lidar_ego()
+        shown_world = self._world_of(sample)  # outside the message group: a first visit builds the scene
         with self._target.atomic():
+            self._set_world(shown_world)
             self._set_boxes(sample.boxes)
+            self._set_objects(sample.boxes)
             self._set_cameras(sample, images)
             self._set_lidar(lidar_ego)
             self.set_heatmap(heatmap_rgba)
@@ -291,6 +320,17 @@ class SceneView:
             self._has_heatmap = True
         self.heatmap.visible = self._has_heatmap and self._show_heatmap
 
+    @property
+    def has_world(self) -> bool:
+        """The shown sample's generated world is drawn (hidden or not)."""
+        return self._has_world
+
+    def set_world_visible(self, visible: bool) -> None:
+        """Show or hide the generated world (layout and class meshes); boxes are wireframes while it shows."""
+        self._show_world = visible
+        with self._target.atomic():
+            self._apply_world_visibility()
+
     def set_boxes_visible(self, visible: bool) -> None:
         self._show_boxes = visible
         self.boxes.visible = self.headings.visible = visible and bool(self._boxes)
@@ -322,6 +362,76 @@ class SceneView:
                 camera.up_direction = (0.0, 0.0, 1.0)
                 camera.position = position
                 camera.look_at = look_at  # after position, which moves look_at along with it
+
+    def _world_of(self, sample: Sample) -> ShownWorld | None:
+        """The generated world of ``sample``; None for a recorded dataroot or a scene that does not match
+        its rebuild (then only the boxes are drawn, as for a recorded one)."""
+        if self._generated is None:
+            return None
+        try:
+            scene = self._generated.scene(sample)
+        except ProbeError:
+            return None
+        return ShownWorld(
+            sample.scene_name, world_glbs(scene.network.layout), invert_transform(sample.T_global_from_ego)
+        )
+
+    def _set_world(self, shown: ShownWorld | None) -> None:
+        self._has_world = shown is not None
+        if shown is not None:
+            if shown.scene_name != self._world_scene:  # a new scene: its layers' one upload
+                for name, glb in shown.layer_glbs.items():
+                    layer = self.world_layers.get(name)
+                    if layer is None:
+                        self.world_layers[name] = self._scene.add_glb(
+                            f"{self._root}/world/{name}", glb, cast_shadow=False, receive_shadow=False
+                        )
+                    else:
+                        layer.glb_data = glb
+                for name, layer in self.world_layers.items():
+                    layer.visible = name in shown.layer_glbs
+                self._world_scene = shown.scene_name
+            T = shown.T_ego_from_global
+            self.world.wxyz = matrix_to_quat(T[:3, :3])
+            self.world.position = T[:3, 3]
+        self._apply_world_visibility()
+
+    def _set_objects(self, boxes: Sequence[Box3D]) -> None:
+        """Each box as its class's mesh, one batched node per class (the generated world only)."""
+        by_class: dict[str, list[Box3D]] = {}
+        if self._has_world:
+            for box in boxes:
+                by_class.setdefault(class_key(box), []).append(box)
+        self._object_boxes = {key: tuple(chosen) for key, chosen in by_class.items()}
+        for key, chosen in self._object_boxes.items():
+            positions = np.stack([b.center_ego for b in chosen]).astype(np.float32)  # (n, 3)
+            wxyzs = np.stack([yaw_to_quat(b.yaw_ego) for b in chosen]).astype(np.float32)  # (n, 4)
+            scales = np.stack([b.size_lwh for b in chosen]).astype(np.float32)  # the unit mesh -> the box
+            node = self.objects.get(key)
+            if node is None:
+                node = self._scene.add_batched_meshes_trimesh(
+                    f"{self._root}/objects/{key}",
+                    class_mesh(key).to_trimesh(),
+                    batched_wxyzs=wxyzs,
+                    batched_positions=positions,
+                    batched_scales=scales,
+                    lod="off",  # instance index = position in _object_boxes only without LOD copies
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
+                node.on_click(lambda event, key=key: self._handle_object_click(key, event))
+                self.objects[key] = node
+            else:
+                node.batched_positions, node.batched_wxyzs, node.batched_scales = positions, wxyzs, scales
+        self._apply_world_visibility()
+
+    def _apply_world_visibility(self) -> None:
+        shown = self._show_world and self._has_world
+        self.world.visible = shown
+        for key, node in self.objects.items():
+            node.visible = shown and key in self._object_boxes
+        # Around the class meshes the boxes are outlines; without them, translucent solids as before.
+        self.boxes.wireframe = shown
 
     def _set_boxes(self, boxes: Sequence[Box3D]) -> None:
         self._boxes = tuple(boxes)
@@ -399,6 +509,16 @@ class SceneView:
 
     def _handle_box_click(self, event: viser.SceneNodePointerEvent) -> None:
         box = self.box_of_click(event.instance_index, event.ray_origin, event.ray_direction)
+        if box is not None and self._on_box_click is not None:
+            self._on_box_click(box, event.client)
+
+    def _handle_object_click(self, key: str, event: viser.SceneNodePointerEvent) -> None:
+        drawn = self._object_boxes.get(key, ())  # one read: a sample switch swaps the dict
+        index = event.instance_index
+        if index is not None and 0 <= index < len(drawn):
+            box: Box3D | None = drawn[index]
+        else:
+            box = self.box_of_click(None, event.ray_origin, event.ray_direction)
         if box is not None and self._on_box_click is not None:
             self._on_box_click(box, event.client)
 

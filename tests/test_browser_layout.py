@@ -114,8 +114,13 @@ def test_no_panel_covers_a_control(served, browser, width: int, height: int):  #
         )
 
         assert page.evaluate(OPEN_FOLDERS_JS) > 0  # Closed-loop replay starts folded
-        page.wait_for_timeout(500)  # the folders' open transition
-        result = page.evaluate(CHECK_CONTROLS_JS)
+        # The folders' open transition takes 500 ms on a free machine and longer on a busy one: check
+        # again until it has settled, so only an overlap that stays is reported.
+        for _ in range(20):
+            page.wait_for_timeout(500)
+            result = page.evaluate(CHECK_CONTROLS_JS)
+            if not result["problems"]:
+                break
         assert set(result["checked"]) >= EXPECTED, f"not found: {EXPECTED - set(result['checked'])}"
         assert not result["problems"], f"at {width}x{height}:\n" + "\n".join(result["problems"])
     finally:

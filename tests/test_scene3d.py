@@ -1,9 +1,12 @@
 """The viser scene: nodes exist and update in place, boxes are one batched node, the heatmap texture
-lies on the BEV range with row 0 toward +x, and box picking / descriptions work headless."""
+lies on the BEV range with row 0 toward +x, and box picking / descriptions work headless. On a generated
+split the world (layout layers and class meshes) follows the ego; on a recorded one there is none."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -14,10 +17,14 @@ import viser
 
 from app.heatmap import ColorScale, bev_to_rgba
 from app.overlays import box_color
+from app.probes import GeneratedWorld
 from app.scene3d import SceneView, describe_box, heatmap_pose, pick_box
-from model.data.geometry import BevGrid, quat_to_matrix
+from app.world3d import SURFACE_Z, class_key, world_meshes
+from model.data.geometry import BevGrid, invert_transform, quat_to_matrix, transform_points
+from model.data.nuscenes import NuScenes
 from model.data.rig import make_rig
 from model.data.sample import CAMERA_NAMES, Box3D, CameraView, Sample
+from model.data.world.generate import default_config, generate_split
 
 
 def _box(x: float, y: float, yaw: float = 0.0, category: str = "vehicle.car", token: str = "") -> Box3D:
@@ -168,3 +175,104 @@ def test_describe_box_is_escaped_markdown() -> None:
     text = describe_box(odd)
     assert "<b>" not in text and "speed: unknown" in text and "**other**" in text
     assert "\\*" in text and "\\_" in text
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory) -> tuple[NuScenes, GeneratedWorld]:
+    """A tiny generated split (one scene, two key frames) and its rebuilt world."""
+    root = tmp_path_factory.mktemp("world3d")
+    config = default_config("demo", scenes=1, seconds=1.0, scale=0.2, workers=1)
+    generate_split(root, config, progress=False)
+    dataset = NuScenes(root, config.version)
+    world = GeneratedWorld.open(dataset)
+    assert isinstance(world, GeneratedWorld), world
+    return dataset, world
+
+
+def _key_frames(dataset: NuScenes) -> list[Sample]:
+    scene = dataset.scenes()[0]
+    return [dataset.sample(token) for token in dataset.scene_samples(scene.token)]
+
+
+def test_the_generated_world_follows_the_ego_and_draws_each_object_as_its_class(
+    server: viser.ViserServer, generated: tuple[NuScenes, GeneratedWorld]
+) -> None:
+    dataset, world = generated
+    samples = _key_frames(dataset)
+    assert len(samples) >= 2 and all(s.boxes for s in samples)
+    view = SceneView(server, BevGrid(), world=world)
+    view.show_sample(samples[0], images={})
+    assert view.has_world and view.world.visible
+    assert set(view.world_layers) == {"ground", "paint", "props"}
+    layers = {name: (node, node.glb_data) for name, node in view.world_layers.items()}
+    for sample in samples:
+        view.show_sample(sample, images={})
+        # The layers' parent carries T_ego_from_global: the ego's global position lands on the origin.
+        T_ego_from_global = invert_transform(sample.T_global_from_ego)
+        assert np.allclose(quat_to_matrix(view.world.wxyz), T_ego_from_global[:3, :3], atol=1e-6)
+        assert np.allclose(view.world.position, T_ego_from_global[:3, 3])
+        R, t = quat_to_matrix(view.world.wxyz), view.world.position
+        assert np.allclose(R @ sample.T_global_from_ego[:3, 3] + t, 0.0, atol=1e-6)
+        # One batched class mesh per class present, one instance per box, on the box.
+        shown = {key: node for key, node in view.objects.items() if node.visible}
+        assert {key: len(node.batched_positions) for key, node in shown.items()} == Counter(
+            class_key(b) for b in sample.boxes
+        )
+        for key, node in shown.items():
+            boxes = [b for b in sample.boxes if class_key(b) == key]
+            assert np.allclose(node.batched_positions, [b.center_ego for b in boxes], atol=1e-5)
+            assert np.allclose(node.batched_scales, [b.size_lwh for b in boxes], atol=1e-5)
+        assert view.boxes.visible and view.boxes.wireframe  # outlines around the meshes
+    # The same layer nodes and GLBs: a key frame re-poses the world, it uploads nothing.
+    assert {name: (node, node.glb_data) for name, node in view.world_layers.items()} == layers
+
+    view.set_world_visible(False)
+    assert not view.world.visible and not any(node.visible for node in view.objects.values())
+    assert not view.boxes.wireframe  # translucent solids again, as without a world
+    view.set_world_visible(True)
+    assert view.world.visible and view.boxes.wireframe
+
+
+def test_the_ego_drives_on_the_drawn_road(generated: tuple[NuScenes, GeneratedWorld]) -> None:
+    dataset, world = generated
+    sample = _key_frames(dataset)[0]
+    ground = world_meshes(world.scene(sample).network.layout).ground
+    corners_ego = transform_points(
+        invert_transform(sample.T_global_from_ego), ground.vertices.astype(np.float64)
+    )
+    triangles = corners_ego.reshape(-1, 3, 3)
+    surface = np.isclose(triangles[:, 0, 2], SURFACE_Z, atol=1e-4)
+    a, b, c = (triangles[surface, k, :2] for k in range(3))
+    side = lambda p, q: (q[:, 0] - p[:, 0]) * (0 - p[:, 1]) - (q[:, 1] - p[:, 1]) * (0 - p[:, 0])  # noqa: E731
+    s1, s2, s3 = side(a, b), side(b, c), side(c, a)
+    under_ego = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+    assert under_ego.any()
+
+
+def test_a_sample_that_does_not_match_its_rebuild_shows_boxes_only(
+    server: viser.ViserServer, generated: tuple[NuScenes, GeneratedWorld]
+) -> None:
+    dataset, world = generated
+    sample = _key_frames(dataset)[0]
+    moved = sample.T_global_from_ego.copy()
+    moved[0, 3] += 5.0
+    view = SceneView(server, BevGrid(), world=world)
+    view.show_sample(dataclasses.replace(sample, T_global_from_ego=moved), images={})
+    assert not view.has_world and not view.world.visible and view.objects == {}
+    assert view.boxes.visible and not view.boxes.wireframe
+
+
+def test_a_recorded_dataroot_has_no_world_and_lidar_coloured_by_height(
+    server: viser.ViserServer, tmp_path: Path
+) -> None:
+    view = SceneView(server, BevGrid())
+    lidar = np.zeros((300, 5))
+    lidar[:, 0] = np.linspace(-20, 20, 300)
+    lidar[:, 2] = np.linspace(-2.0, 4.0, 300)
+    view.show_sample(_sample(tmp_path, "s", (_box(10, 0),), lidar=lidar), images={})
+    view.set_lidar_visible(True)
+    assert not view.has_world and view.world_layers == {} and view.objects == {}
+    assert not view.world.visible and not any("/objects/" in n for n in _scene_node_names(server))
+    assert view.boxes.visible and not view.boxes.wireframe
+    colors = np.asarray(view.lidar.colors)
+    assert view.lidar.visible and len(np.unique(colors, axis=0)) > 50  # low and high points differ
