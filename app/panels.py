@@ -1097,12 +1097,28 @@ def _sample_markdown(view: SampleView) -> str:
     )
 
 
-def _timing_markdown(result: TurnResult) -> str:
-    parts = []
+def timing_parts(result: TurnResult) -> list[tuple[str, float]]:
+    """Where a turn's seconds went, in an order that adds up to ``result.seconds``: per model its BEV
+    encoding (when not cached), answer and faithfulness check, then the rest (waiting for the model
+    worker, checking the answer, drawing the maps), which is what the total leaves over."""
+    parts: list[tuple[str, float]] = []
     for a in result.answers:
-        encode = f", BEV encoding {_secs(a.qa.encode_s)}" if a.qa.encode_s else ", cached BEV"
-        parts.append(f"{escape_markdown(a.model_name)} {_secs(a.qa.answer_s)}{encode}")
-    return f"_answered in {_secs(result.seconds)} ({'; '.join(parts)})_"
+        name = a.model_name
+        if a.qa.encode_s:
+            parts.append((f"{name} BEV encoding", a.qa.encode_s))
+        parts.append((f"{name} answer", a.qa.answer_s))
+        if a.qa.faithfulness_s:
+            parts.append((f"{name} faithfulness", a.qa.faithfulness_s))
+    rest = result.seconds - sum(seconds for _, seconds in parts)
+    parts.append(("waiting in line, checks and maps", max(0.0, rest)))
+    return parts
+
+
+def _timing_markdown(result: TurnResult) -> str:
+    shown = " + ".join(f"{escape_markdown(label)} {_secs(s)}" for label, s in timing_parts(result))
+    cached = [a.model_name for a in result.answers if not a.qa.encode_s]
+    note = f"; cached BEV: {', '.join(cached)}" if cached else ""
+    return f"_answered in {_secs(result.seconds)} = {shown}{note}_"
 
 
 def _secs(seconds: float) -> str:

@@ -216,3 +216,16 @@ def test_go_to_turn_returns_to_its_key_frame_and_maps(ui):
     ui.turn_dropdown.value = label
     wait_for(lambda: ui.sample_slider.value == 1 and not ui.token_dropdown.disabled and ui.map_image.visible)
     assert ui.session.index == 0
+
+
+def test_the_timing_line_adds_up(ui):
+    from app.panels import timing_parts
+
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True
+    wait_for(lambda: "answered in" in ui.ask_info.content)
+    result = ui.session.last_turn
+    parts = timing_parts(result)
+    assert sum(seconds for _, seconds in parts) == pytest.approx(result.seconds, abs=1e-6)
+    assert any(label.endswith(" answer") for label, _ in parts)
+    assert " = " in ui.ask_info.content and "waiting in line" in ui.ask_info.content
