@@ -208,7 +208,7 @@ class TabUi:
             self.show_frustums = gui.add_checkbox("Camera frustums", True)
             generated = not isinstance(self.backend.world, str)
             self.show_world = gui.add_checkbox(
-                "World", generated, disabled=not generated,
+                "World", False, disabled=not generated,
                 hint="the generated world in the 3D view: road, lane lines, buildings and each object's "
                 "class mesh (boxes become outlines)" if generated
                 else "a recorded (nuScenes) dataroot has no generated world to draw: the 3D view shows boxes",

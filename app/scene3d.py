@@ -152,7 +152,10 @@ class SceneView:
         self._generated = world  # None: a recorded dataroot, boxes only
         self._world_scene: str | None = None  # the scene whose layers the world nodes hold
         self._has_world = False  # the shown sample's world is drawn (it matched its rebuild)
-        self._show_world = world is not None
+        # Off until asked for (the Display folder's World): four tabs of it in one software-rendered
+        # browser did not finish loading in the suite, so its layers are uploaded only when first shown.
+        self._show_world = False
+        self._last_world: ShownWorld | None = None  # the shown sample's world, drawn or not
         # Per class mesh: the shown boxes it draws, in its instance order (a click's instance index).
         self._object_boxes: dict[str, tuple[Box3D, ...]] = {}
 
@@ -329,7 +332,8 @@ class SceneView:
         """Show or hide the generated world (layout and class meshes); boxes are wireframes while it shows."""
         self._show_world = visible
         with self._target.atomic():
-            self._apply_world_visibility()
+            self._set_world(self._last_world)
+            self._set_objects(self._boxes)
 
     def set_boxes_visible(self, visible: bool) -> None:
         self._show_boxes = visible
@@ -378,7 +382,8 @@ class SceneView:
 
     def _set_world(self, shown: ShownWorld | None) -> None:
         self._has_world = shown is not None
-        if shown is not None:
+        self._last_world = shown
+        if shown is not None and self._show_world:
             if shown.scene_name != self._world_scene:  # a new scene: its layers' one upload
                 for name, glb in shown.layer_glbs.items():
                     layer = self.world_layers.get(name)
@@ -399,7 +404,7 @@ class SceneView:
     def _set_objects(self, boxes: Sequence[Box3D]) -> None:
         """Each box as its class's mesh, one batched node per class (the generated world only)."""
         by_class: dict[str, list[Box3D]] = {}
-        if self._has_world:
+        if self._has_world and self._show_world:
             for box in boxes:
                 by_class.setdefault(class_key(box), []).append(box)
         self._object_boxes = {key: tuple(chosen) for key, chosen in by_class.items()}

@@ -202,7 +202,11 @@ def test_the_generated_world_follows_the_ego_and_draws_each_object_as_its_class(
     assert len(samples) >= 2 and all(s.boxes for s in samples)
     view = SceneView(server, BevGrid(), world=world)
     view.show_sample(samples[0], images={})
-    assert view.has_world and view.world.visible
+    # Off until asked for: nothing of the world is uploaded, the boxes are solids.
+    assert view.has_world and not view.world.visible and not view.world_layers and not view.objects
+    assert not view.boxes.wireframe
+    view.set_world_visible(True)
+    assert view.world.visible
     assert set(view.world_layers) == {"ground", "paint", "props"}
     layers = {name: (node, node.glb_data) for name, node in view.world_layers.items()}
     for sample in samples:
@@ -257,6 +261,7 @@ def test_a_sample_that_does_not_match_its_rebuild_shows_boxes_only(
     moved = sample.T_global_from_ego.copy()
     moved[0, 3] += 5.0
     view = SceneView(server, BevGrid(), world=world)
+    view.set_world_visible(True)
     view.show_sample(dataclasses.replace(sample, T_global_from_ego=moved), images={})
     assert not view.has_world and not view.world.visible and view.objects == {}
     assert view.boxes.visible and not view.boxes.wireframe
