@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import viser
-from test_panels import wait_for
-from test_session import make_backend, write_tiny_split
+from test_panels import backend, ui, wait_for  # noqa: F401  (backend, ui: the panel fixtures)
 
 from app.mass import box_cells, mass_markdown, mass_shares, object_name
-from app.panels import CAPTION_PX, STALE_FAILED, TabUi, stale_caption, stale_card
-from app.session import Backend, SessionError
+from app.panels import CAPTION_PX, STALE_FAILED, stale_caption, stale_card
+from app.session import SessionError
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.sample import Box3D
 
@@ -152,23 +149,7 @@ def test_the_list_stops_after_the_top_objects():
 # -- the map panel ----------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def backend(tmp_path_factory) -> Iterator[Backend]:
-    b = make_backend(write_tiny_split(tmp_path_factory.mktemp("mass_split")))
-    yield b
-    b.close()
-
-
-@pytest.fixture
-def ui(backend) -> Iterator[TabUi]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    tab = TabUi(server, backend)
-    yield tab
-    tab.close(wait=True)
-    server.stop()
-
-
-def test_the_map_panel_lists_objects_and_marks_a_recomputing_map_stale(ui, monkeypatch):
+def test_the_map_panel_lists_objects_and_marks_a_recomputing_map_stale(ui, monkeypatch):  # noqa: F811
     ui.drivelm_dropdown.value = ui.drivelm_dropdown.options[1]
     ui.ask_button.value = True
     wait_for(lambda: ui.map_objects.visible and "computing" not in ui.faithfulness.content)

@@ -3,17 +3,14 @@ as plain functions, then the widgets on the tiny backend's tab."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-import viser
-from test_panels import wait_for
-from test_session import LONG_Q, SHORT_Q, YES_NO_Q, make_backend, write_tiny_split
+from test_panels import backend, ui, wait_for  # noqa: F401  (backend, ui: the panel fixtures)
+from test_session import LONG_Q, SHORT_Q, YES_NO_Q
 
 from app.config import resolve_dataset
-from app.panels import TabUi
 from app.probes import box_tag, object_question
 from app.questions import (
     ALL_CATEGORIES,
@@ -28,7 +25,7 @@ from app.questions import (
     object_name,
     question_choices,
 )
-from app.session import Backend, DriveLMQuestion
+from app.session import DriveLMQuestion
 from model.data.drivelm import QA_CATEGORIES, KeyFrame, format_tag, load_drivelm, parse_tags
 from model.data.nuscenes import NuScenes
 from model.data.sample import Sample
@@ -157,23 +154,7 @@ def test_picking_a_label_gives_the_question_as_written(generated):
 # The widgets
 
 
-@pytest.fixture(scope="module")
-def backend(tmp_path_factory) -> Iterator[Backend]:
-    b = make_backend(write_tiny_split(tmp_path_factory.mktemp("picker_split")))
-    yield b
-    b.close()
-
-
-@pytest.fixture
-def ui(backend) -> Iterator[TabUi]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    tab = TabUi(server, backend)
-    yield tab
-    tab.close(wait=True)
-    server.stop()
-
-
-def test_the_tab_filters_by_category_and_text_and_picks_the_question(ui):
+def test_the_tab_filters_by_category_and_text_and_picks_the_question(ui):  # noqa: F811
     def questions_shown() -> list[str]:
         # The tiny split's questions have no c-tags: each label ends with its question as written.
         options = ui.drivelm_dropdown.options
