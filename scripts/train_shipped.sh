@@ -21,9 +21,13 @@ stage detect runs/detect
 # detection rule above the majority class on val), or the LLM has nothing to read. STAGE_CHECK=warn
 # records the check and goes on.
 if [ ! -f runs/detect/stage_check.json ]; then
-  if ! $PY -m model.eval.stage_check runs/detect --train data/train --val data/val --require \
-      > runs/detect/stage_check.tmp; then
-    [ "${STAGE_CHECK:-require}" = warn ] || { echo "stopped before align (STAGE_CHECK=warn goes on)" >&2; exit 1; }
+  rc=0
+  $PY -m model.eval.stage_check runs/detect --train data/train --val data/val --require \
+    > runs/detect/stage_check.tmp || rc=$?
+  # 1: the BEV does not see (warn may go on); anything else: the check itself failed, so stop.
+  if [ "$rc" -ne 0 ] && { [ "$rc" -ne 1 ] || [ "${STAGE_CHECK:-require}" != warn ]; }; then
+    echo "stopped before align (stage check exit $rc; STAGE_CHECK=warn goes on when the BEV does not see)" >&2
+    exit 1
   fi
   mv runs/detect/stage_check.tmp runs/detect/stage_check.json
 fi
