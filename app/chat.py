@@ -135,6 +135,41 @@ def faithfulness_words(score: float) -> str:
     return f"{MAP_EXPLAINS}: {map_verdict(score).value} ({score:+.2f})"
 
 
+class FaithState(enum.Enum):
+    """Where the map panel's faithfulness line is with the map settings shown."""
+
+    FRESH = "fresh"  # the score is of the settings shown (None: the answer has no tokens to score)
+    COMPUTING = "computing"  # a new answer's map is drawn, its score is not in yet
+    STALE = "stale"  # the settings changed: the score shown is of the previous ones, a new one is coming
+
+
+def map_settings_words(method: str, layers: range | None, token_text: str | None) -> str:
+    """The settings a map (and its score) was computed for, e.g. "mean, layers 0–5, whole answer".
+    ``layers`` is None for the methods that always use every layer (rollout, relevancy, TAM)."""
+    parts = [method]
+    if layers is not None:
+        parts.append(f"layer {layers.start}" if len(layers) == 1 else f"layers {layers.start}–{layers[-1]}")
+    if token_text is None:
+        parts.append("whole answer")
+    else:  # a whitespace token would otherwise show as empty quotes
+        parts.append(f"token “{safe_text(token_text).strip() or '␣'}”")
+    return ", ".join(parts)
+
+
+def faithfulness_line(score: float | None, settings: str, state: FaithState) -> str:
+    """The map panel's faithfulness of one model's map, as markdown: the verdict and number with the
+    settings (:func:`map_settings_words`) they are of. A stale line says so and that the number belongs
+    to the previous settings: a Layers or Method change takes the worker seconds to score, and until
+    then the old number must not read as the new settings' score."""
+    shown = escape_markdown(settings)
+    if state is FaithState.COMPUTING:
+        return f"{MAP_EXPLAINS}: computing… for {shown}"
+    words = f"{MAP_EXPLAINS}: n/a" if score is None else faithfulness_words(score)
+    if state is FaithState.STALE:
+        return f"{words} for the previous settings ({shown}) — _stale, recomputing…_"
+    return f"{words} for {shown}"
+
+
 @dataclass(frozen=True)
 class ModelReply:
     """One model's answer to a turn."""

@@ -28,10 +28,11 @@ from viser import uplot
 from app.chat import (
     FAITHFULNESS_HELP,
     FIRST_LOOK_MARKDOWN,
-    MAP_EXPLAINS,
+    FaithState,
     box_legend_markdown,
     escape_markdown,
-    faithfulness_words,
+    faithfulness_line,
+    map_settings_words,
     safe_text,
 )
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
@@ -54,7 +55,9 @@ from app.replay import (
     VIEWER_CONFIG,
     ScenarioReplay,
     boxes_at,
+    hazard_box_at,
     speed_series,
+    step_at,
     xy_global_to_start_ego,
 )
 from app.report import render_bev_image
@@ -136,6 +139,9 @@ class TabUi:
         self._stale_since: float | None = None  # time.monotonic() the awaited recompute began
         self._stale_method = ""
         self._stale_ticker: threading.Thread | None = None
+        # The maps whose scores the faithfulness line shows: marked stale, with their settings, while a
+        # settings change is scored (empty while it shows none, e.g. while a new answer's are computed).
+        self._faith_views: list[HeatmapView] = []
         self._build()
         first = backend.scene_names()[0]
         with self._quietly():
@@ -270,8 +276,16 @@ class TabUi:
                 "Replay time", min=0.0, max=VIEWER_CONFIG.duration_s, step=0.1, initial_value=0.0,
                 disabled=True, hint="where each ego (its colour) and the hazard (red) are at that time",
             )  # fmt: skip
-            self.replay_result = gui.add_markdown("")
             names = list(self.backend.models.models)
+            self.replay_model = gui.add_dropdown(
+                "Replay model", names, hint="whose cameras and planner saliency the replay time shows"
+            )
+            self.replay_step_caption = gui.add_markdown("", visible=False)
+            self.replay_cameras = gui.add_image(np.zeros((2, 3, 3), np.uint8), format="jpeg", visible=False)
+            self.replay_saliency = gui.add_image(
+                np.full((2, 2, 3), 255, np.uint8), format="png", visible=False
+            )
+            self.replay_result = gui.add_markdown("")
             self.speed_plot = gui.add_uplot(
                 data=(np.zeros(2), *[np.zeros(2) for _ in names]),
                 series=(
@@ -358,6 +372,7 @@ class TabUi:
         self.run_scenario_button.on_click(g(lambda _: self._start_scenario()))
         self.cancel_button.on_click(g(lambda _: self.session.cancel_scenario()))
         self.replay_time.on_update(g(lambda _: self._quiet or self._show_replay_time(self.replay_time.value)))
+        self.replay_model.on_update(g(lambda _: self._show_replay_step(self.replay_time.value)))
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -751,6 +766,18 @@ class TabUi:
                 for b in boxes_at(replay, t_s)
             ]
         )
+        self._show_replay_step(t_s)
+
+    def _show_replay_step(self, t_s: float) -> None:
+        replay = self.session.scenario_replay
+        if replay is None:
+            return
+        mosaic, card, caption = replay_step_view(replay, self.replay_model.value, t_s)
+        self.replay_cameras.image = mosaic
+        self.replay_saliency.image = card
+        self.replay_step_caption.content = caption
+        for handle in (self.replay_step_caption, self.replay_cameras, self.replay_saliency):
+            handle.visible = True
 
     # -- chat -----------------------------------------------------------------------------------
 
@@ -849,13 +876,14 @@ class TabUi:
 
     def _recompute(self) -> None:
         """Maps for new settings: rollout / relevancy / faithfulness may take the worker seconds. Until
-        the new map is drawn the old one stays up, dimmed, with the time waited on a banner."""
-        self.faithfulness.content = "_computing…_"
+        the new map is drawn the old one stays up, dimmed, with the time waited on a banner; the old
+        scores stay too, marked stale."""
+        self._faith_pending(recompute=True, views=[])
         ticket = self._mark_stale()
 
         def job() -> None:
             try:
-                self._refresh_where(compute=True)
+                self._refresh_where(compute=True, recompute=True)
                 self._refresh_pictures()
             finally:
                 self._end_stale(ticket)
@@ -905,12 +933,24 @@ class TabUi:
             self.map_image.image = card
             self.map_image.label = label
 
-    def _refresh_where(self, compute: bool) -> None:
+    def _faith_pending(self, recompute: bool, views: list[HeatmapView]) -> None:
+        """The faithfulness line while scores are computed. After a settings change (``recompute``) the
+        scores shown stay up, marked stale with the settings they are of; otherwise the new maps' lines
+        (``views``) say computing."""
+        if recompute and self._faith_views:
+            self.faithfulness.content = _faith_markdown(self._faith_views, FaithState.STALE)
+        elif views:
+            self._faith_views = []
+            self.faithfulness.content = _faith_markdown(views, FaithState.COMPUTING)
+        else:
+            self.faithfulness.content = "_computing…_"
+
+    def _refresh_where(self, compute: bool, recompute: bool = False) -> None:
         """BEV map images, colour bar and faithfulness for the latest answer on this sample.
 
         ``compute=False`` (a sample switch) only hides what does not apply, never waits for the worker.
         The maps come first; the faithfulness scores (a batch of knocked-out forwards in the worker)
-        follow, and also update the chat."""
+        follow, and also update the chat. ``recompute``: for changed map settings of the same answer."""
         session = self.session
         if not session.has_heatmap():
             with self._stale_lock:
@@ -919,6 +959,7 @@ class TabUi:
             self.map_image.visible = False
             self.map_objects.visible = False
             self.ground_dropdown.visible = False
+            self._faith_views = []
             self.faithfulness.content = "_Ask a question about this sample to see where the model looked._"
             return
         if not compute:
@@ -942,9 +983,10 @@ class TabUi:
         self.map_objects.content = _objects_markdown(views)
         self.map_objects.visible = True
         self.ground_dropdown.visible = compare is not None
-        self.faithfulness.content = _faith_markdown(views, pending=True)
-        scored = [session.heatmap(v.model_name) for v in views]
-        self.faithfulness.content = _faith_markdown([v for v in scored if v is not None])
+        self._faith_pending(recompute, views)
+        scored = [v for v in (session.heatmap(v.model_name) for v in views) if v is not None]
+        self._faith_views = scored
+        self.faithfulness.content = _faith_markdown(scored, FaithState.FRESH)
         self.conversation.content = session.conversation_markdown(newest_first=True)
 
     # -- export ---------------------------------------------------------------------------------
@@ -1037,6 +1079,29 @@ def _replay_markdown(replay: ScenarioReplay) -> str:
             f"| {escape_markdown(name)} | {run.score:.2f} / 5 | {impact} | {point} | {_secs(run.seconds)} |"
         )
     return "\n".join(rows)
+
+
+def replay_step_view(
+    replay: ScenarioReplay, model_name: str, t_s: float
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """``model_name``'s planning step at or before ``t_s``: (the six cameras it saw as one mosaic, its
+    planner-saliency card (the BEV map, ego facing up, the hazard outlined, over its colour bar), a
+    caption). Saliency, not attention: the planning head has none (see ``app.replay.planner_saliency``)."""
+    run = replay.runs[model_name]
+    step = step_at(run, t_s)
+    # Each step on its own scale: the gradient's size varies a lot from step to step, where it lies is
+    # what the map is for.
+    scale = ColorScale(0.0, float(step.saliency.max()))
+    hazard = hazard_box_at(replay, run, step.t_s)
+    bev = render_bev_image(step.saliency, scale, TURBO, run.bev_grid, [hazard])
+    card = _stack([bev, _colorbar(TURBO, scale, "planner saliency", bev.shape[1])], axis=0)
+    caption = (
+        f"**{escape_markdown(model_name)}** · planning step {run.steps.index(step) + 1} of "
+        f"{len(run.steps)} at {step.t_s:.1f} s: the cameras it saw, and its planner saliency (how "
+        "strongly each BEV cell moves the plan; the planning head has no attention), ego facing up, "
+        "the hazard outlined"
+    )
+    return step.mosaic(), card, caption
 
 
 def _probe_markdown(view: CounterfactualView) -> str:
@@ -1136,13 +1201,12 @@ def _token_option(i: int, token: str) -> str:
     return f"{i + 1}. {shown}"
 
 
-def _faith_markdown(views, pending: bool = False) -> str:
+def _faith_markdown(views: list[HeatmapView], state: FaithState) -> str:
     parts = []
     for v in views:
-        if pending or v.faithfulness is None:
-            faith = f"{MAP_EXPLAINS}: {'computing…' if pending else 'n/a'}"
-        else:
-            faith = faithfulness_words(v.faithfulness)
+        layers = v.layers if v.method is MapMethod.MEAN else None  # the others always use every layer
+        settings = map_settings_words(v.method.value, layers, v.token_text)
+        faith = faithfulness_line(v.faithfulness, settings, state)
         share = f"{100 * v.bev_share:.0f} % of attention on BEV tokens"
         parts.append(f"**{escape_markdown(v.model_name)}** {faith} · {share}")
     parts.append(FAITHFULNESS_HELP)

@@ -4,7 +4,8 @@ The simulation is ``model.drive.closed_loop.rollout`` unchanged (re-rendered cam
 previous step's BEV as history, planner, kinematic bicycle, contact test), so what the viewer shows is
 what the closed-loop benchmark scores. This module adds what a viewer needs around it: the planners of
 the loaded checkpoints, a cache per (checkpoint, scenario, variant, seed), one run at a time, a cancel
-checked at every planning step, progress text, and the trajectories as arrays to draw.
+checked at every planning step, progress text, the trajectories as arrays to draw, and per planning
+step the cameras the model saw with a map of where its planner looked (``ReplayStep``).
 
 Scenarios are built from their type, variant and jitter seed alone (``build_scenario``), never from the
 dataroot, so replay works the same on a generated split and on a recorded nuScenes one. Nothing here
@@ -22,18 +23,23 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from app.models import ModelSet
+from app.overlays import camera_mosaic
 from model.assemble import PlanningModel, load_planner
+from model.bev.planner import Command, PlannerHead
 from model.data.geometry import (
     EGO_CENTER_X,
     EGO_SIZE_LWH,
+    BevGrid,
     footprints,
     invert_transform,
     make_transform,
     rot_z,
     transform_points,
 )
+from model.data.sample import Box3D
 from model.data.world.agents import ScriptedAgent
 from model.data.world.scenarios import Scenario, ScenarioScene, build_scenario
 from model.drive.closed_loop import (
@@ -42,6 +48,7 @@ from model.drive.closed_loop import (
     ClosedLoopConfig,
     Driver,
     Observation,
+    PlanFrame,
     Rollout,
     rollout,
     scenario_name,
@@ -89,9 +96,58 @@ class ScenarioKey:
         return f"{scenario_name(self.scenario)} jitter {self.seed}"
 
 
+# A step's six cameras are kept as one mosaic at most this wide (the viewer's panel shows less), as a
+# JPEG: a scenario's 2 x 18 steps then take a few MB, where the raw 800x450 frames would take ~230 MB,
+# and the cache keeps every scenario a server ran.
+STEP_MOSAIC_WIDTH_PX = 960
+STEP_MOSAIC_GAP_PX = 4
+STEP_JPEG_QUALITY = 85
+
+
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
+class ReplayStep:
+    """One planning step of a run as the viewer shows it: what the model saw, where its planner looked."""
+
+    t_s: float  # seconds after the start
+    mosaic_jpeg: bytes  # the six rendered cameras in camera_mosaic's layout, JPEG
+    saliency: np.ndarray  # (rows, cols) float32 >= 0 on the encoder's BEV grid: ``planner_saliency``
+
+    def mosaic(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB: the six cameras of this step."""
+        bgr = cv2.imdecode(np.frombuffer(self.mosaic_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def planner_saliency(planner: PlannerHead, bev: torch.Tensor, command: Command) -> np.ndarray:
+    """(rows, cols) |d progress / d BEV| summed over channels, where progress is the sum of the plan's
+    waypoint distances from the ego (what braking or going on changes): where the planner looked.
+
+    The planning head (convolutions, pooling, an MLP) has no attention to show, so gradient saliency,
+    the standard substitute, stands in for it. One backward pass through the small head, on a detached
+    copy of ``bev`` (1, C, rows, cols), so the run's own tensors are untouched."""
+    with torch.enable_grad():
+        bev_in = bev.detach().clone().requires_grad_(True)  # (1, C, rows, cols)
+        waypoints_ego = planner(bev_in, torch.tensor([int(command)], device=bev.device))  # (1, T, 2)
+        (grad,) = torch.autograd.grad(waypoints_ego.norm(dim=-1).sum(), bev_in)
+    return grad[0].abs().sum(dim=0).cpu().numpy().astype(np.float32)  # (rows, cols)
+
+
+def replay_step(frame: PlanFrame, planner: PlannerHead) -> ReplayStep:
+    """A planning step's frame reduced to what the viewer keeps: the cameras' mosaic and the saliency."""
+    first = next(iter(frame.images.values()))  # (H, W, 3)
+    tile_w = min(first.shape[1], (STEP_MOSAIC_WIDTH_PX - 2 * STEP_MOSAIC_GAP_PX) // 3)
+    tile_h = round(tile_w * first.shape[0] / first.shape[1])
+    mosaic = camera_mosaic(frame.images, (tile_w, tile_h), gap=STEP_MOSAIC_GAP_PX)
+    ok, jpeg = cv2.imencode(".jpg", mosaic[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, STEP_JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError("JPEG encoding of a replay step's cameras failed")
+    return ReplayStep(frame.t_s, jpeg.tobytes(), planner_saliency(planner, frame.bev, frame.command))
+
+
 @dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class ModelReplay:
-    """One model's run: the ego's rear axle and the hazard's box centre at every control step."""
+    """One model's run: the ego's rear axle and the hazard's box centre at every control step, and what
+    it saw and where its planner looked at every planning step."""
 
     model_name: str
     checkpoint: Path
@@ -108,6 +164,8 @@ class ModelReplay:
     reference_speed_mps: float  # the no-action ego's impact speed (the score's v_r)
     score: float  # NeuroNCAP: 5 without contact, else 4 * max(0, 1 - v_i / v_r)
     seconds: float  # wall time of the run
+    steps: tuple[ReplayStep, ...]  # (P,) every planning step, in time order
+    bev_grid: BevGrid  # the grid of the steps' saliency maps
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,6 +173,7 @@ class ScenarioReplay:
     key: ScenarioKey
     description: str
     hazard_size_lwh: tuple[float, float, float]
+    hazard_category: str  # nuScenes category, e.g. "vehicle.car"
     reference_impact_s: float  # when the no-action ego hits the hazard
     duration_s: float
     runs: dict[str, ModelReplay]  # per model name, in the ModelSet's order
@@ -193,6 +252,34 @@ def boxes_at(replay: ScenarioReplay, t_s: float) -> list[ReplayBox]:
     return boxes
 
 
+def step_at(run: ModelReplay, t_s: float) -> ReplayStep:
+    """The last planning step at or before ``t_s`` (the first one before the start): the step whose plan
+    the ego was following at ``t_s``; after a run's contact, its last."""
+    times_s = np.array([s.t_s for s in run.steps])  # (P,)
+    k = int(np.searchsorted(times_s, t_s + 1e-6, side="right")) - 1  # a slider's 0.5 may be 0.4999999
+    return run.steps[max(k, 0)]
+
+
+def hazard_box_at(replay: ScenarioReplay, run: ModelReplay, t_s: float) -> Box3D:
+    """The hazard at ``t_s`` as a box in ``run``'s ego frame then: to outline on a map of that step."""
+    k = int(np.argmin(np.abs(run.times_s - t_s)))
+    x, y = run.ego_xy_global[k]
+    T_ego_from_global = invert_transform(
+        make_transform(rot_z(float(run.ego_yaw_global[k])), (float(x), float(y), 0.0))
+    )
+    center_global = np.array([*run.hazard_xy_global[k], replay.hazard_size_lwh[2] / 2])
+    return Box3D(
+        token=HAZARD,
+        center_ego=transform_points(T_ego_from_global, center_global[None])[0],
+        size_lwh=np.array(replay.hazard_size_lwh),
+        yaw_ego=float(run.hazard_yaw_global[k] - run.ego_yaw_global[k]),
+        category=replay.hazard_category,
+        attributes=(),
+        velocity_ego=np.full(2, np.nan),
+        instance_token=HAZARD,
+    )
+
+
 class _SteppedDriver:
     """A driver that reports each planning step and stops the run once ``cancel`` is set: the cancel
     and progress hooks live here so that ``rollout`` itself stays the benchmark's."""
@@ -242,8 +329,10 @@ def model_replay(
     scenario_scene: ScenarioScene,
     control_hz: float,
     seconds: float,
+    steps: tuple[ReplayStep, ...],
+    bev_grid: BevGrid,
 ) -> ModelReplay:
-    """A rollout as arrays on the run's control-step clock."""
+    """A rollout as arrays on the run's control-step clock, with its planning steps."""
     times_s = np.arange(len(out.states)) / control_hz  # the start, then after every control step
     hazard = _hazard(scenario_scene)
     start_us = scenario_scene.scene.start_us
@@ -264,6 +353,8 @@ def model_replay(
         reference_speed_mps=out.run.reference_speed,
         score=out.run.score,
         seconds=seconds,
+        steps=steps,
+        bev_grid=bev_grid,
     )
 
 
@@ -349,11 +440,21 @@ class ScenarioReplayer:
                         step = round(t_s * config.plan_hz) + 1
                         progress(f"{name}: planning step {step}/{steps} (t = {t_s:.1f} s)")
 
-                driver = _SteppedDriver(CheckpointDriver(planner, config.scale), cancel, on_step)
+                recorded: list[ReplayStep] = []
+
+                def on_frame(
+                    frame: PlanFrame, head: PlannerHead = planner.planner, out: list[ReplayStep] = recorded
+                ) -> None:
+                    out.append(replay_step(frame, head))
+
+                driver = _SteppedDriver(CheckpointDriver(planner, config.scale, on_frame), cancel, on_step)
                 t0 = time.perf_counter()
                 out = rollout(driver, scenario_scene, config)
                 seconds = time.perf_counter() - t0
-                run = model_replay(vm.name, vm.source, out, scenario_scene, config.control_hz, seconds)
+                run = model_replay(
+                    vm.name, vm.source, out, scenario_scene, config.control_hz, seconds,
+                    tuple(recorded), planner.model.encoder.grid,
+                )  # fmt: skip
                 self._runs[cache_key] = run
             runs[vm.name] = run
         hazard = _hazard(scenario_scene)
@@ -361,6 +462,7 @@ class ScenarioReplayer:
             key=key,
             description=scenario_scene.scene.description,
             hazard_size_lwh=tuple(float(v) for v in hazard.spec.size_lwh),  # type: ignore[arg-type]
+            hazard_category=hazard.spec.category,
             reference_impact_s=scenario_scene.reference_impact_s,
             duration_s=config.duration_s,
             runs=runs,

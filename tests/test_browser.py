@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import viser
@@ -13,8 +14,13 @@ from test_probes import write_generated_split
 from test_session import make_backend
 from viewer_server import wait_until
 
-from app.panels import attach
+from app.panels import TabUi, attach
 from app.session import Backend
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Browser, Page
+
+    from model.data.sample import Box3D
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -52,6 +58,28 @@ def served(tmp_path_factory) -> Iterator[tuple[str, Backend, dict]]:
     backend.close()
 
 
+def open_page(
+    browser: Browser, url: str, tabs: dict[int, TabUi], viewport: tuple[int, int], errors: list[str]
+) -> tuple[Page, TabUi]:
+    """A new ``viewport`` (width, height) page on the viewer at ``url``, once its tab is built and the
+    cameras are shown; ``tabs`` are the viewer's live tabs (as ``attach`` keeps them), and the page's
+    console errors and uncaught exceptions go to ``errors``. Returns (page, the page's TabUi)."""
+    from test_browser_tabs import watch_errors  # here: test_browser_tabs imports this module
+
+    width, height = viewport
+    page = browser.new_page(viewport={"width": width, "height": height})
+    watch_errors(page, errors)
+    known = set(tabs)
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=60_000)
+    page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=60_000)
+    # The tab's widgets are built on connect (slow on a loaded machine); the cameras show once the first
+    # sample is drawn.
+    wait_until(lambda: set(tabs) - known, 180, "the page's tab")
+    page.locator("img").first.wait_for(timeout=60_000)
+    return page, tabs[max(set(tabs) - known)]
+
+
 def test_page_asks_and_answers_in_chromium(served):
     if not CHROMIUM.is_file():
         pytest.fail(f"{CHROMIUM} is missing: apt-get install -y chromium")
@@ -62,20 +90,7 @@ def test_page_asks_and_answers_in_chromium(served):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.on(
-                "console",
-                lambda m: errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None,
-            )
-            page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=30_000)
-            page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=30_000)
-            # The tab's widgets are built on connect; the mosaic shows once the first sample is drawn.
-            wait_until(lambda: len(tabs) == 1, 30)
-            tab = next(iter(tabs.values()))
-            page.locator("img").first.wait_for(timeout=30_000)
-
+            page, tab = open_page(browser, url, tabs, (1600, 1000), errors)
             box = page.locator(f"xpath={QUESTION_INPUT}").first
             box.click()
             box.fill(QUESTION)  # the first perception question of every generated key frame
@@ -105,33 +120,15 @@ def test_point_edit_and_ask_about_an_object_in_chromium(served):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
-            known = set(tabs)
-            page.goto(url)
-            page.wait_for_selector("canvas", timeout=30_000)
-            page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=30_000)
-            wait_until(lambda: set(tabs) - known, 180)  # the tab is registered once built (slow when loaded)
-            tab = tabs[max(set(tabs) - known)]
-            page.locator("img").first.wait_for(timeout=30_000)
+            page, tab = open_page(browser, url, tabs, (1600, 1000), errors)
             box_input = page.locator(f"xpath={QUESTION_INPUT}").first
             box_input.click()
             box_input.fill(QUESTION)
             page.get_by_role("button", name="Ask", exact=True).click()
             wait_until(lambda: tab.session.has_heatmap(), 180)
 
-            # Point the tab's 3D camera at a box the cameras see, then click the middle of the canvas.
             sample = tab.session.view().sample
-            target = next(b for b in sorted(sample.boxes, key=lambda b: b.distance) if _tagged(sample, b))
-            x, y, z = (float(v) for v in target.center_ego)
-            tab.target.camera.up_direction = (0.0, 0.0, 1.0)
-            tab.target.camera.position = (x - 6.0, y, z + 6.0)
-            tab.target.camera.look_at = (x, y, z)
-            page.wait_for_timeout(1500)
-            canvas = page.locator("canvas").first.bounding_box()
-            assert canvas is not None
-            page.mouse.click(canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2)
-            wait_until(lambda: tab.session.selected_box is not None, 30)
+            target = click_nearest_box(page, tab)
             assert tab.session.selected_box.token == target.token
 
             remove = page.get_by_role("button", name="Remove object")
@@ -158,6 +155,23 @@ def test_point_edit_and_ask_about_an_object_in_chromium(served):
         finally:
             browser.close()
     assert not errors, "JavaScript errors:\n" + "\n".join(errors)
+
+
+def click_nearest_box(page: Page, tab: TabUi) -> Box3D:
+    """As a user: click the nearest object the cameras see in the 3D view (the tab's 3D camera is
+    pointed at it, then the middle of the canvas is clicked). Returns its box once the tab selected one."""
+    sample = tab.session.view().sample
+    target = next(b for b in sorted(sample.boxes, key=lambda b: b.distance) if _tagged(sample, b))
+    x, y, z = (float(v) for v in target.center_ego)
+    tab.target.camera.up_direction = (0.0, 0.0, 1.0)
+    tab.target.camera.position = (x - 6.0, y, z + 6.0)
+    tab.target.camera.look_at = (x, y, z)
+    page.wait_for_timeout(1500)
+    canvas = page.locator("canvas").first.bounding_box()
+    assert canvas is not None
+    page.mouse.click(canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2)
+    wait_until(lambda: tab.session.selected_box is not None, 30, "a selected object")
+    return target
 
 
 def _tagged(sample, box) -> bool:

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_browser import ARTIFACTS, served  # noqa: F401  (served: the module's viewer, a fixture)
-from test_browser_tabs import browser, watch_errors  # noqa: F401  (browser: a fixture)
+from test_browser import ARTIFACTS, open_page, served  # noqa: F401  (served: the module's viewer, a fixture)
+from test_browser_tabs import browser  # noqa: F401  (browser: a fixture)
 from viewer_server import wait_until
 
 from app.overlays import LABEL_HEIGHT_OF_TILE_WIDTH
@@ -84,25 +84,12 @@ EXPECTED = {
 }  # fmt: skip
 
 
-def open_viewer(chromium, viewer, width: int, height: int, errors: list[str]):
-    """A new page on ``viewer`` (the ``served`` fixture) at ``width`` x ``height``, once its tab is built
-    and the cameras shown. Returns (page, its TabUi)."""
-    url, _backend, tabs = viewer
-    page = chromium.new_page(viewport={"width": width, "height": height})
-    watch_errors(page, errors)
-    known = set(tabs)
-    page.goto(url)
-    page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=60_000)
-    wait_until(lambda: set(tabs) - known, 180, "the tab's widgets")
-    page.locator("img").first.wait_for(timeout=60_000)
-    page.wait_for_timeout(1000)  # let the docked columns settle
-    return page, tabs[max(set(tabs) - known)]
-
-
 @pytest.mark.parametrize(("width", "height"), VIEWPORTS)
 def test_no_panel_covers_a_control(served, browser, width: int, height: int):  # noqa: F811
     errors: list[str] = []
-    page, _tab = open_viewer(browser, served, width, height, errors)
+    url, _backend, tabs = served
+    page, _tab = open_page(browser, url, tabs, (width, height), errors)
+    page.wait_for_timeout(1000)  # let the docked columns settle
     try:
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / f"layout_{width}x{height}.png"))  # as a first visit shows it
@@ -130,7 +117,9 @@ def test_no_panel_covers_a_control(served, browser, width: int, height: int):  #
 
 def test_top_down_view_looks_straight_down(served, browser):  # noqa: F811
     errors: list[str] = []
-    page, tab = open_viewer(browser, served, *VIEWPORTS[0], errors)
+    url, _backend, tabs = served
+    page, tab = open_page(browser, url, tabs, VIEWPORTS[0], errors)
+    page.wait_for_timeout(1000)  # let the docked columns settle
     try:
         camera = tab.target.camera
 

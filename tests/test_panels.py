@@ -95,6 +95,33 @@ def test_both_models_show_side_by_side_maps_and_difference(ui):
     assert ui.faithfulness.content.count(MAP_EXPLAINS) >= 2  # one line per model
 
 
+def test_the_faithfulness_line_is_marked_stale_until_new_settings_are_scored(ui, monkeypatch):
+    ui.question.value = "Is the road clear?"
+    ui.ask_button.value = True
+    wait_for(lambda: ui.map_image.visible and "computing" not in ui.faithfulness.content)
+    fresh = ui.faithfulness.content
+    assert "for mean, layers 0–1, whole answer" in fresh and "stale" not in fresh
+    number = fresh.split(" for ", 1)[0]  # "**distilled** map explains the answer: yes (+0.12)"
+
+    # Hold the new map and score in the worker: until they come the old number stays, marked stale.
+    release = threading.Event()
+    heatmap = ui.session.heatmap
+
+    def slow_heatmap(*args, **kwargs):
+        release.wait(30)
+        return heatmap(*args, **kwargs)
+
+    monkeypatch.setattr(ui.session, "heatmap", slow_heatmap)
+    ui.layer_slider.value = (1, 1)
+    stale = ui.faithfulness.content
+    assert stale.startswith(f"{number} for the previous settings (mean, layers 0–1, whole answer)")
+    assert "stale, recomputing" in stale
+    release.set()
+    wait_for(lambda: "computing" not in ui.faithfulness.content)
+    assert "for mean, layer 1, whole answer" in ui.faithfulness.content
+    assert "stale" not in ui.faithfulness.content
+
+
 def test_switching_samples_and_bad_input_never_raise(ui):
     ui.question.value = "   "
     ui.ask_button.value = True

@@ -1,7 +1,7 @@
 """Closed-loop replay through the Session API, on the tiny split (a recorded nuScenes-format dataroot:
 replay builds its scenarios from type, variant and seed, never from the dataroot) with tiny seeded
 checkpoints that carry a planning head: both scores, the benchmark's own numbers, the cache, cancel,
-one run at a time, and bad input."""
+one run at a time, bad input, and each planning step's cameras and planner saliency."""
 
 from __future__ import annotations
 
@@ -16,13 +16,24 @@ from test_panels import wait_for
 from test_session import TinySplit, make_backend, write_tiny_checkpoint, write_tiny_split
 
 from app.models import BASELINE, DISTILLED, load_models
-from app.panels import TabUi
-from app.replay import HAZARD, ScenarioKey, boxes_at
+from app.panels import TabUi, replay_step_view
+from app.replay import (
+    HAZARD,
+    STEP_MOSAIC_GAP_PX,
+    ScenarioKey,
+    boxes_at,
+    hazard_box_at,
+    planner_saliency,
+    step_at,
+)
+from app.report import BEV_IMAGE_PX
 from app.session import Backend, SessionError
 from model.assemble import load_planner
 from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH
+from model.data.rig import make_rig
+from model.data.sample import CAMERA_NAMES
 from model.data.world.scenarios import SideCutIn, build_scenario
-from model.drive.closed_loop import CheckpointDriver, ClosedLoopConfig, rollout
+from model.drive.closed_loop import CheckpointDriver, ClosedLoopConfig, PlanFrame, rollout
 from model.drive.planning import neuroncap_score
 from model.lm.llm import TinySpec, load_llm
 
@@ -95,11 +106,83 @@ def test_both_models_drive_with_the_benchmarks_scores_and_a_second_look_is_cache
     )
     assert bench.run.score == base.score and bench.impact_s == base.impact_s
     np.testing.assert_allclose(np.stack([s.xy for s in bench.states]), base.ego_xy_global)
+    np.testing.assert_array_equal(bench.plans_ego, base.plans_ego)  # the replay's frame hook changed none
     # A second look, from another tab too, is the cached object, at once and without progress.
     texts.clear()
     t0 = time.perf_counter()
     again = backend.new_session().run_scenario("side", 2, 0, progress=texts.append)
     assert again is replay and time.perf_counter() - t0 < 0.05 and not texts
+
+
+def test_every_planning_step_keeps_its_cameras_and_a_planner_saliency_map(backend):
+    replay = backend.new_session().run_scenario("side", 2, 0)  # cached after the first test
+    assert replay is not None
+    cam = make_rig(CONFIG.scale)["CAM_FRONT"]  # 160x90 renders: small enough to keep at full size
+    mosaic_hw = (2 * cam.height + STEP_MOSAIC_GAP_PX, 3 * cam.width + 2 * STEP_MOSAIC_GAP_PX)
+    for name, run in replay.runs.items():
+        grid = backend.models.models[name].bev_grid
+        assert run.bev_grid == grid
+        times_s = np.array([s.t_s for s in run.steps])
+        assert len(run.steps) == len(run.plans_ego)  # one step per plan, at the plan times
+        np.testing.assert_allclose(times_s, np.arange(len(run.steps)) / CONFIG.plan_hz)
+        for step in run.steps:
+            assert step.saliency.shape == (grid.rows, grid.cols) and step.saliency.dtype == np.float32
+            assert np.isfinite(step.saliency).all() and (step.saliency >= 0).all() and step.saliency.max() > 0
+            mosaic = step.mosaic()
+            assert mosaic.shape == (*mosaic_hw, 3) and mosaic.dtype == np.uint8
+        # The ego drives on: what it sees and where its planner looks change between steps.
+        assert np.abs(run.steps[0].mosaic().astype(int) - run.steps[-1].mosaic().astype(int)).mean() > 1.0
+        assert not np.array_equal(run.steps[0].saliency, run.steps[-1].saliency)
+        # The step shown for a time is the last planning step at or before it.
+        for t_s in [*run.times_s, 0.49, 0.5, 0.51, CONFIG.duration_s + 1.0]:
+            expected = run.steps[int(np.flatnonzero(times_s <= t_s + 1e-9)[-1])]
+            assert step_at(run, float(t_s)) is expected, t_s
+        assert step_at(run, -1.0) is run.steps[0]
+    # At the start the ego frame is the start-ego frame: the hazard's box is where boxes_at puts it.
+    base = replay.runs[BASELINE]
+    hazard = hazard_box_at(replay, base, 0.0)
+    np.testing.assert_allclose(hazard.center_ego, boxes_at(replay, 0.0)[2].center_start_ego, atol=1e-9)
+    # The view for a time: that step's mosaic, its map card (the BEV image over its colour bar), a caption.
+    mosaic, card, caption = replay_step_view(replay, DISTILLED, 0.7)
+    step = replay.runs[DISTILLED].steps[1]  # planned at 0.5 s
+    np.testing.assert_array_equal(mosaic, step.mosaic())
+    assert card.dtype == np.uint8 and card.shape[1] == BEV_IMAGE_PX and card.shape[0] > BEV_IMAGE_PX
+    assert caption.startswith(f"**{DISTILLED}** · planning step 2 of {len(replay.runs[DISTILLED].steps)}")
+    assert "planner saliency" in caption and "attention" not in caption.replace("has no attention", "")
+
+
+def test_the_frame_hook_sees_each_step_and_leaves_the_rollout_unchanged(backend):
+    """CheckpointDriver's on_frame: every planning step's rendered cameras and the BEV its plan came
+    from; the rollout is the one without a hook; the replay's saliency is that of the hook's BEV."""
+    checkpoint = backend.models.models[BASELINE].source
+    planning = load_planner(checkpoint)
+    frames: list[PlanFrame] = []
+    scene = build_scenario(SideCutIn(2), 0)
+    hooked = rollout(CheckpointDriver(planning, CONFIG.scale, on_frame=frames.append), scene, CONFIG)
+    plain = rollout(CheckpointDriver(planning, CONFIG.scale), scene, CONFIG)
+    np.testing.assert_array_equal(hooked.plans_ego, plain.plans_ego)
+    np.testing.assert_array_equal(
+        np.stack([s.xy for s in hooked.states]), np.stack([s.xy for s in plain.states])
+    )
+    assert hooked.impact_s == plain.impact_s and hooked.run.score == plain.run.score
+    cam = make_rig(CONFIG.scale)["CAM_FRONT"]
+    grid = backend.models.models[BASELINE].bev_grid
+    assert [f.t_s for f in frames] == pytest.approx(np.arange(len(hooked.plans_ego)) / CONFIG.plan_hz)
+    for frame, plan, command in zip(frames, hooked.plans_ego, hooked.commands, strict=True):
+        assert sorted(frame.images) == sorted(CAMERA_NAMES)
+        assert all(
+            im.shape == (cam.height, cam.width, 3) and im.dtype == np.uint8 for im in frame.images.values()
+        )
+        assert frame.bev.shape[0] == 1 and frame.bev.shape[2:] == (grid.rows, grid.cols)
+        assert not frame.bev.requires_grad and frame.command == command
+        np.testing.assert_array_equal(frame.waypoints_ego, plan)
+    # The replay recorded the saliency of exactly these BEVs, and computing it leaves the BEV as it was.
+    replay = backend.new_session().run_scenario("side", 2, 0)
+    assert replay is not None
+    bev_before = frames[1].bev.clone()
+    saliency = planner_saliency(planning.planner, frames[1].bev, frames[1].command)
+    assert frames[1].bev.equal(bev_before)
+    np.testing.assert_allclose(saliency, replay.runs[BASELINE].steps[1].saliency, rtol=1e-5, atol=1e-12)
 
 
 def test_cancel_stops_the_run_at_the_next_planning_step(backend):
@@ -211,8 +294,20 @@ def test_the_panel_runs_cancels_and_shows_both_scores(backend):
         assert not ui.replay_time.disabled and ui.scene_view.replay_boxes.visible
         at_end = ui.scene_view.replay_boxes.points.copy()
         assert at_end.shape == (3 * 12, 2, 3)
+        # The step's cameras and planner saliency, for the chosen model: the last step after a run.
+        assert ui.replay_cameras.visible and ui.replay_saliency.visible and ui.replay_step_caption.visible
+        assert ui.replay_model.options == (BASELINE, DISTILLED) and ui.replay_model.value == BASELINE
+        replay = ui.session.scenario_replay
+        last = len(replay.runs[BASELINE].steps)
+        assert ui.replay_step_caption.content.startswith(f"**{BASELINE}** · planning step {last} of {last}")
         ui.replay_time.value = 0.0
         wait_for(lambda: not np.array_equal(at_end, ui.scene_view.replay_boxes.points))
+        wait_for(lambda: "planning step 1 of" in ui.replay_step_caption.content)
+        ui.replay_model.value = DISTILLED
+        wait_for(lambda: ui.replay_step_caption.content.startswith(f"**{DISTILLED}** · planning step 1 of"))
+        mosaic, card, _ = replay_step_view(replay, DISTILLED, 0.0)
+        np.testing.assert_array_equal(ui.replay_cameras.image, mosaic)
+        np.testing.assert_array_equal(ui.replay_saliency.image, card)
     finally:
         ui.close(wait=True)
         server.stop()

@@ -14,11 +14,14 @@ from app.chat import (
     MAP_EXPLAINS_FROM,
     MAP_FAILS_AT,
     Conversation,
+    FaithState,
     MapVerdict,
     ModelReply,
     Turn,
     box_legend_markdown,
+    faithfulness_line,
     faithfulness_words,
+    map_settings_words,
     map_verdict,
 )
 from app.overlays import CLASS_COLORS
@@ -47,6 +50,24 @@ def test_faithfulness_words_give_the_verdict_and_the_number():
     assert faithfulness_words(-0.2) == "map explains the answer: no (-0.20)"
     assert faithfulness_words(0.04) == "map explains the answer: unclear (+0.04)"
     assert "log p" not in FAITHFULNESS_HELP and "knocked" not in FAITHFULNESS_HELP
+
+
+def test_faithfulness_line_names_its_settings_and_says_when_it_is_stale():
+    mean = map_settings_words("mean", range(0, 6), None)
+    assert mean == "mean, layers 0–5, whole answer"
+    assert map_settings_words("mean", range(3, 4), " car") == "mean, layer 3, token “car”"
+    assert map_settings_words("rollout", None, " ") == "rollout, token “␣”"
+    fresh = faithfulness_line(0.42, mean, FaithState.FRESH)
+    assert fresh == "map explains the answer: yes (+0.42) for mean, layers 0–5, whole answer"
+    stale = faithfulness_line(0.42, mean, FaithState.STALE)
+    # The old number stays, said to be the previous settings' while the new one is computed.
+    assert stale.startswith("map explains the answer: yes (+0.42) for the previous settings (mean, layers")
+    assert "stale, recomputing" in stale and "stale" not in fresh and "computing" not in fresh
+    computing = faithfulness_line(None, mean, FaithState.COMPUTING)
+    assert computing == "map explains the answer: computing… for mean, layers 0–5, whole answer"
+    assert faithfulness_line(None, mean, FaithState.FRESH).startswith("map explains the answer: n/a for")
+    # Token text is escaped: a model's token cannot inject markdown into the panel.
+    assert "\\*\\*" in faithfulness_line(0.1, map_settings_words("tam", None, "**x"), FaithState.FRESH)
 
 
 def _chat(*replies: ModelReply, truth: str | None = "Yes.") -> str:

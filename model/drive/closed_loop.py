@@ -24,6 +24,7 @@ mixes the scenario type and variant into its seed, so each (seed, variant) draws
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -301,13 +302,34 @@ def cameras_to_batch(
     return stack_cameras(images_input, Ks, Ts, image_hw)
 
 
-class CheckpointDriver:
-    """A checkpoint's encoder + planner on cameras rendered from the simulated world."""
+@dataclass(frozen=True, eq=False)  # holds images and a tensor: compare by identity
+class PlanFrame:
+    """What one planning step of a ``CheckpointDriver`` saw and planned, for a viewer to show."""
 
-    def __init__(self, model: PlanningModel, scale: float = DEFAULT_SCALE) -> None:
+    t_s: float  # seconds since the run's start
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8 RGB as rendered, before the JPEG trip
+    bev: torch.Tensor  # (1, C, rows, cols) the BEV the plan was made from (with history if the model has it)
+    command: Command  # the driving command the planner was given
+    waypoints_ego: np.ndarray  # (T, 2) the plan, in the ego frame at ``t_s``
+
+
+class CheckpointDriver:
+    """A checkpoint's encoder + planner on cameras rendered from the simulated world.
+
+    ``on_frame``, when given, sees every planning step's ``PlanFrame``; it is called inside the plan's
+    ``torch.no_grad`` and must not change the frame's arrays or tensor (the BEV is also the next step's
+    history). Without it the driver does nothing beyond planning, so benchmark runs are unchanged."""
+
+    def __init__(
+        self,
+        model: PlanningModel,
+        scale: float = DEFAULT_SCALE,
+        on_frame: Callable[[PlanFrame], None] | None = None,
+    ) -> None:
         self.model = model
         self.planner = model.planner_config
         self.rig = make_rig(scale)
+        self.on_frame = on_frame
         self._prev: tuple[torch.Tensor, np.ndarray] | None = None  # (no-history BEV, T_global_from_ego)
 
     def reset(self, scenario: ScenarioScene) -> None:
@@ -317,9 +339,8 @@ class CheckpointDriver:
     def plan(self, observation: Observation) -> np.ndarray:
         encoder = self.model.encoder
         device = encoder.pillars_ego.device
-        batch = cameras_to_batch(
-            render_cameras(observation.world, self.rig), self.rig, self.model.model.encoder.image_hw
-        ).to(device)
+        images = render_cameras(observation.world, self.rig)  # name -> (H, W, 3) uint8
+        batch = cameras_to_batch(images, self.rig, self.model.model.encoder.image_hw).to(device)
         T_global_from_ego = observation.ego.T_global_from_ego
         # The next step's temporal input (model.bev.history); without history it is the BEV itself.
         own_bev = history_bev(encoder, batch)  # (1, C, rows, cols)
@@ -331,7 +352,10 @@ class CheckpointDriver:
             bev = encoder(batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=motion)
         self._prev = (own_bev, T_global_from_ego)
         command = torch.tensor([int(observation.command)], device=device)
-        return self.model.planner(bev, command)[0].cpu().numpy().astype(np.float64)  # (T, 2)
+        waypoints = self.model.planner(bev, command)[0].cpu().numpy().astype(np.float64)  # (T, 2)
+        if self.on_frame is not None:
+            self.on_frame(PlanFrame(observation.t_s, images, bev, observation.command, waypoints))
+        return waypoints
 
 
 # ---------------------------------------------------------------------------------------------
