@@ -182,6 +182,7 @@ BENCHES: tuple[Bench, ...] = (
         headlines=(
             Headline("sample switch, warm", ("sample_switch_ms", "warm_median"), "ms"),
             Headline("sample switch, cold", ("sample_switch_ms", "cold_median"), "ms"),
+            Headline("sample switch, world shown", ("sample_switch_ms", "with_world_median"), "ms"),
             Headline(
                 "question -> answer + heatmap, first",
                 ("question_ms", "sample_0", "first_answer_and_heatmap_ms"),

@@ -6,7 +6,8 @@
 - ``sample_switch_ms``: a tab switching key frame (images loaded and resized, boxes and heatmap drawn
   on the six cameras, the mosaic encoded, boxes / frustum images / LIDAR / ground heatmap pushed to the
   3D scene), measured on an in-process viser server; ``cold`` = first visit of a sample, ``warm`` = its
-  images already cached. Goal ≤ 300 ms.
+  images already cached; ``with_world`` = warm switches with the generated world shown in the 3D view
+  (``world_shown_first_ms``: ticking World, which uploads the scene's layers). Goal ≤ 300 ms.
 - ``overlays``: bench/overlays.py's comparison of our box + heatmap drawing with nuscenes-devkit's
   ``render_sample_data`` for the same boxes (``speedup_vs_devkit``; goal ≥ 10x).
 - ``counterfactual_s``: the counterfactual round trip through ``Session.counterfactual`` (rebuild of the
@@ -144,6 +145,14 @@ def _time_switches(backend, switches: int) -> dict:
         for _ in range(5):
             switch(1)
             with_heatmap.append(switch(0))
+        # The generated world in the 3D view (road, buildings, class meshes): its first showing uploads
+        # the scene's layers once; switches after it move them by the new ego pose.
+        world_first, world_warm = None, []
+        if not isinstance(backend.world, str):
+            t0 = time.perf_counter()
+            tab.show_world.value = True  # in process, the callback runs at once
+            world_first = time.perf_counter() - t0
+            world_warm = [switch(i) for _ in range(2) for i in range(count)]
         tab.close(wait=True)
     finally:
         server.stop()
@@ -153,6 +162,9 @@ def _time_switches(backend, switches: int) -> dict:
         "warm_median": round(statistics.median(warm) * 1e3, 1),
         "warm_max": round(max(warm) * 1e3, 1),
         "with_heatmap_median": round(statistics.median(with_heatmap) * 1e3, 1),
+        "world_shown_first_ms": None if world_first is None else round(world_first * 1e3, 1),
+        "with_world_median": round(statistics.median(world_warm) * 1e3, 1) if world_warm else None,
+        "with_world_max": round(max(world_warm) * 1e3, 1) if world_warm else None,
     }
 
 
