@@ -101,7 +101,9 @@ STALE_FAILED = "new map failed: see the status line"
 class TabUi:
     """All widgets and callbacks of one tab. ``target`` is a ClientHandle (a real tab) or the server."""
 
-    def __init__(self, target: viser.ClientHandle | viser.ViserServer, backend: Backend) -> None:
+    def __init__(
+        self, target: viser.ClientHandle | viser.ViserServer, backend: Backend, show_world: bool = True
+    ) -> None:
         self.target = target
         self.backend = backend
         self.session: Session = backend.new_session()
@@ -142,7 +144,7 @@ class TabUi:
         # The maps whose scores the faithfulness line shows: marked stale, with their settings, while a
         # settings change is scored (empty while it shows none, e.g. while a new answer's are computed).
         self._faith_views: list[HeatmapView] = []
-        self._build()
+        self._build(show_world)
         first = backend.scene_names()[0]
         with self._quietly():
             self.scene_dropdown.value = first
@@ -150,7 +152,7 @@ class TabUi:
 
     # -- layout ---------------------------------------------------------------------------------
 
-    def _build(self) -> None:
+    def _build(self, show_world: bool) -> None:
         gui = self.target.gui
         gui.configure_theme(
             control_width="large", dark_mode=False, show_share_button=False, brand_color=BRAND_RGB
@@ -214,7 +216,7 @@ class TabUi:
             self.show_frustums = gui.add_checkbox("Camera frustums", True)
             generated = not isinstance(self.backend.world, str)
             self.show_world = gui.add_checkbox(
-                "World", False, disabled=not generated,
+                "World", show_world and generated, disabled=not generated,
                 hint="the generated world in the 3D view: road, lane lines, buildings and each object's "
                 "class mesh (boxes become outlines)" if generated
                 else "a recorded (nuScenes) dataroot has no generated world to draw: the 3D view shows boxes",
@@ -357,6 +359,8 @@ class TabUi:
             g(lambda _: self.scene_view.set_cameras_visible(self.show_frustums.value))
         )
         self.show_world.on_update(g(lambda _: self.scene_view.set_world_visible(self.show_world.value)))
+        if self.show_world.value:  # the layers upload with the first key frame shown
+            self.scene_view.set_world_visible(True)
         self.top_down_button.on_click(g(lambda _: self.scene_view.look_from_above()))
         self.export_button.on_click(g(lambda _: self._export()))
         self.ask_about_button.on_click(g(lambda _: self._start_ask_about()))
@@ -1006,8 +1010,9 @@ class TabUi:
             self._ask_thread.join(timeout=60)
 
 
-def attach(server: viser.ViserServer, backend: Backend) -> dict[int, TabUi]:
-    """Build a TabUi for every tab that connects (and drop it when the tab goes). Returns the live map."""
+def attach(server: viser.ViserServer, backend: Backend, show_world: bool = True) -> dict[int, TabUi]:
+    """Build a TabUi for every tab that connects (and drop it when the tab goes). Returns the live map.
+    ``show_world``: whether World starts ticked on a generated dataroot."""
     tabs: dict[int, TabUi] = {}
     server.initial_camera.position = (-22.0, 0.0, 18.0)  # behind and above the ego car
     server.initial_camera.look_at = (12.0, 0.0, 0.0)
@@ -1020,7 +1025,7 @@ def attach(server: viser.ViserServer, backend: Backend) -> dict[int, TabUi]:
     @server.on_client_connect
     def _connect(client: viser.ClientHandle) -> None:
         try:
-            tabs[client.client_id] = TabUi(client, backend)
+            tabs[client.client_id] = TabUi(client, backend, show_world)
         except Exception:
             log.exception("could not build the viewer for client %s", client.client_id)
             return

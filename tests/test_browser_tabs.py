@@ -103,7 +103,10 @@ def shown_map(tab: TabUi) -> tuple[tuple[int, int], int]:
 
 def test_four_tabs_ask_at_once_and_each_sees_only_its_own(backend, browser):
     errors: list[str] = []
-    with serve_viewer(backend) as served:
+    # Without the generated world: four pages drawing it in software WebGL on two cores kept the server
+    # from building the tabs in time; this test is about answers and maps, and the world shows in the
+    # single-page tests.
+    with serve_viewer(backend, show_world=False) as served:
         pages = [open_tab(browser, served, errors) for _ in range(TABS)]
         try:
             assert pages[0][1].session.num_samples >= TABS

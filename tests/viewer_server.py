@@ -35,11 +35,11 @@ class Served:
 
 
 @contextlib.contextmanager
-def serve_viewer(backend: Backend) -> Iterator[Served]:
+def serve_viewer(backend: Backend, show_world: bool = True) -> Iterator[Served]:
     """Serve ``backend``'s viewer until the block ends; then close every tab and stop the server (the
     backend stays the caller's)."""
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    tabs = attach(server, backend)
+    tabs = attach(server, backend, show_world)
     try:
         yield Served(server, backend, tabs)
     finally:
