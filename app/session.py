@@ -178,7 +178,7 @@ class HeatmapView:
     token_text: str | None
     layers: range  # the layers averaged (mean attention); all layers for rollout / relevancy
     bev_map: np.ndarray  # (h, w) float32 in [0, 1] on ``grid``
-    grid: BevGrid  # the token grid with the encoder's metric extent
+    grid: BevGrid  # the BEV grid the map is on: the encoder's cells and metric extent
     faithfulness: float | None
     bev_share: float  # fraction of the attention/relevance that lands on BEV tokens at all
     sectors: ViewSectors  # the sample's view sectors, naming each box's direction

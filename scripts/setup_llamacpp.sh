@@ -6,15 +6,8 @@
 # priority and leaves the machine usable. Needs a C/C++ compiler and CMake (pip fetches CMake if absent).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if [ -x .venv-llamacpp/bin/python ] && .venv-llamacpp/bin/python -c "import llama_cpp" 2>/dev/null; then
-  exit 0
-fi
-PY=${PYTHON:-python3.11}
-command -v "$PY" >/dev/null || PY=python3
-[ -x .venv-llamacpp/bin/python ] || "$PY" -m venv .venv-llamacpp
-# This machine's pip config names local index folders that may be absent; pip warns about each one.
-quiet() { "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2); }
-quiet .venv-llamacpp/bin/pip install -q --upgrade pip
+source scripts/side_venv.sh
+side_venv .venv-llamacpp llama_cpp
 # CPU only: every GPU backend off, no BLAS (llama.cpp's own CPU kernels, as users run it), tuned to this
 # CPU's instruction set; no tests, examples or servers to build.
 export CMAKE_ARGS="-DGGML_CUDA=OFF -DGGML_METAL=OFF -DGGML_VULKAN=OFF -DGGML_HIP=OFF -DGGML_SYCL=OFF \
