@@ -39,6 +39,8 @@ from model.lm.attribution import MapMethod
 
 REPORT_TILE_SIZE = (480, 270)  # per camera in the mosaic; keeps a report of ~20 questions a few MB
 BEV_IMAGE_PX = 300  # rendered side of a BEV map
+RING_STEP_M = 10.0  # distance rings around the ego on a BEV map
+RING_RGB = (235, 235, 235)
 # Colour bar under each map: cv2's simplex font at this scale draws digits 14 px tall, legible at 1:1.
 _BAR_FONT, _BAR_FONT_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.65
 _BAR_STRIP_PX, _BAR_MARGIN_PX = 14, 8
@@ -265,14 +267,32 @@ def render_bev_image(
     rgb, _ = colorize(bev_map, scale, cmap)  # (rows, cols, 3)
     image = cv2.resize(rgb, (BEV_IMAGE_PX, BEV_IMAGE_PX), interpolation=cv2.INTER_NEAREST)
     extent = extent if extent is not None else BevGrid()
-    _draw_footprints(image, boxes, extent)
     # Pixel of the ego origin: the fraction of the range in front of / left of it.
     v = extent.x_range[1] / (extent.x_range[1] - extent.x_range[0]) * BEV_IMAGE_PX
     u = extent.y_range[1] / (extent.y_range[1] - extent.y_range[0]) * BEV_IMAGE_PX
+    _draw_distance_rings(image, extent, (u, v))
+    _draw_footprints(image, boxes, extent)
     triangle = np.array([[u, v - 8], [u - 5, v + 6], [u + 5, v + 6]], dtype=np.int32)
     cv2.fillPoly(image, [triangle], (255, 255, 255))
     cv2.polylines(image, [triangle], True, (0, 0, 0), 1, cv2.LINE_AA)
     return image
+
+
+def _draw_distance_rings(image: np.ndarray, extent: BevGrid, ego_uv: tuple[float, float]) -> None:
+    """Thin light rings every RING_STEP_M metres around the ego, every other one labelled, in place: a map
+    then reads in metres (how far out the attention lies) without a separate scale."""
+    px_per_m_v = image.shape[0] / (extent.x_range[1] - extent.x_range[0])
+    px_per_m_u = image.shape[1] / (extent.y_range[1] - extent.y_range[0])
+    reach_m = max(abs(r) for r in (*extent.x_range, *extent.y_range))
+    center = (round(ego_uv[0]), round(ego_uv[1]))
+    for k in range(1, int(reach_m // RING_STEP_M) + 1):
+        axes = (round(k * RING_STEP_M * px_per_m_u), round(k * RING_STEP_M * px_per_m_v))
+        cv2.ellipse(image, center, axes, 0, 0, 360, RING_RGB, 1, cv2.LINE_AA)
+        top = center[1] - axes[1]
+        if k % 2 == 0 and top >= 16:  # the label just inside the ring's top, where the image has it
+            text, org = f"{k * RING_STEP_M:g} m", (center[0] + 3, top + 14)
+            cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, RING_RGB, 1, cv2.LINE_AA)
 
 
 def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid) -> None:

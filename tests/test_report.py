@@ -299,3 +299,23 @@ def test_an_open_ended_answer_carries_its_match_score() -> None:
         "There is a car. (matches the ground truth: ROUGE-L 0.54 · map explains the answer: unclear (+0.02))"
         in text
     )
+
+
+def test_bev_maps_carry_distance_rings_around_the_ego() -> None:
+    from app.heatmap import ColorScale
+    from app.report import BEV_IMAGE_PX, RING_RGB, RING_STEP_M, render_bev_image
+    from model.data.geometry import BevGrid
+
+    grid = BevGrid(rows=10, cols=10)  # ±51.2 m, the ego at the centre
+    image = render_bev_image(np.zeros((10, 10)), ColorScale(0.0, 1.0), extent=grid)
+    px_per_m = BEV_IMAGE_PX / 102.4
+    centre = BEV_IMAGE_PX / 2
+    rows, cols = np.nonzero(np.all(np.abs(image.astype(int) - RING_RGB) <= 40, axis=2))
+    radius_m = np.hypot(rows + 0.5 - centre, cols + 0.5 - centre) / px_per_m  # (N,) of ring-coloured pixels
+    radius_m = radius_m[radius_m > 4.0]  # the ego's white triangle is not a ring
+    # Ring pixels lie on the rings (labels aside, which sit just inside a ring's top), one ring per step.
+    on_ring = np.abs(radius_m - np.round(radius_m / RING_STEP_M) * RING_STEP_M) < 1.0
+    assert on_ring.mean() > 0.9
+    rings = {int(np.round(r / RING_STEP_M)) for r in radius_m[on_ring]}
+    assert rings == {1, 2, 3, 4, 5}
+    assert not np.any(np.abs(radius_m - 15.0) < 0.5)  # nothing between two rings
