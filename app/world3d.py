@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import io
 import math
-import threading
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +21,7 @@ import trimesh
 from app.overlays import CLASS_COLORS, OTHER_COLOR
 from model.data.sample import Box3D
 from model.data.world.meshes import PolyMesh, agent_mesh, prop_mesh
-from model.data.world.state import LaneLine, Layout
+from model.data.world.state import LaneLine, Layout, PerLayout
 
 # Heights of the flattened ground layers (metres): below the grid (z = 0) and the heatmap (z = 0.03),
 # a few centimetres apart so that distant layers do not z-fight.
@@ -95,27 +93,18 @@ class WorldMeshes:
     props: ColoredMesh  # buildings, trees, poles
 
 
-_GLB_CACHE: dict[int, tuple[weakref.ref, dict[str, bytes]]] = {}
-_GLB_LOCK = threading.Lock()
+def _build_world_glbs(layout: Layout) -> dict[str, bytes]:
+    meshes = world_meshes(layout)
+    return {
+        name: _glb(mesh)
+        for name, mesh in (("ground", meshes.ground), ("paint", meshes.paint), ("props", meshes.props))
+        if len(mesh.faces)
+    }
 
 
-def world_glbs(layout: Layout) -> dict[str, bytes]:
-    """``world_meshes`` as GLB files by layer name, cached per Layout object: every tab showing a scene
-    sends the same bytes, and building them takes seconds (the props' meshes)."""
-    with _GLB_LOCK:
-        entry = _GLB_CACHE.get(id(layout))
-        if entry is not None and entry[0]() is layout:
-            return entry[1]
-        for key in [k for k, (ref, _) in _GLB_CACHE.items() if ref() is None]:
-            del _GLB_CACHE[key]
-        meshes = world_meshes(layout)
-        glbs = {
-            name: _glb(mesh)
-            for name, mesh in (("ground", meshes.ground), ("paint", meshes.paint), ("props", meshes.props))
-            if len(mesh.faces)
-        }
-        _GLB_CACHE[id(layout)] = (weakref.ref(layout), glbs)
-        return glbs
+# ``world_meshes`` as GLB files by layer name, cached per Layout object: every tab showing a scene sends
+# the same bytes, and building them takes seconds (the props' meshes).
+world_glbs: PerLayout[dict[str, bytes]] = PerLayout(_build_world_glbs)
 
 
 def _glb(mesh: ColoredMesh) -> bytes:

@@ -19,7 +19,6 @@ Frames: global (x east, y north, z up), ego from ``state.T_global_from_ego``, ca
 from __future__ import annotations
 
 import math
-import weakref
 from dataclasses import dataclass, field
 
 import cv2
@@ -29,7 +28,7 @@ from model.data.geometry import invert_transform, rot_z
 from model.data.rig import RigCamera
 from model.data.sample import CATEGORY_TO_DETECTION, DataError
 from model.data.world.meshes import PolyMesh, agent_mesh, draw_order, prop_mesh
-from model.data.world.state import AgentState, Layout, WorldState
+from model.data.world.state import AgentState, Layout, PerLayout, WorldState
 
 MAX_RANGE_M = 120.0  # cameras cull objects whose centre is farther than this
 LIDAR_RANGE_M = 70.0
@@ -161,21 +160,6 @@ class _LayoutGeometry:
     layers: tuple[_GroundLayer, ...]
     props: tuple[_Object, ...]
     prop_shadows: tuple[np.ndarray, ...]  # (8, 3) footprints under tree crowns
-
-
-_LAYOUT_CACHE: dict[int, tuple[weakref.ref, _LayoutGeometry]] = {}
-
-
-def _layout_geometry(layout: Layout) -> _LayoutGeometry:
-    """The layout's drawable geometry, cached per Layout object (a scene's frames share one)."""
-    entry = _LAYOUT_CACHE.get(id(layout))
-    if entry is not None and entry[0]() is layout:
-        return entry[1]
-    for key in [k for k, (ref, _) in _LAYOUT_CACHE.items() if ref() is None]:
-        del _LAYOUT_CACHE[key]
-    geometry = _build_layout_geometry(layout)
-    _LAYOUT_CACHE[id(layout)] = (weakref.ref(layout), geometry)
-    return geometry
 
 
 def _as_polygon(points: np.ndarray, what: str, min_points: int) -> np.ndarray:
@@ -355,6 +339,10 @@ def _build_layout_geometry(layout: Layout) -> _LayoutGeometry:
         if p.kind == "tree":
             shadows.append(_octagon(center[:2], 0.32 * min(p.size_lwh[0], p.size_lwh[1])))
     return _LayoutGeometry(layers, tuple(props), tuple(shadows))
+
+
+# The layout's drawable geometry, cached per Layout object (a scene's frames share one).
+_layout_geometry: PerLayout[_LayoutGeometry] = PerLayout(_build_layout_geometry)
 
 
 def _octagon(center_xy: np.ndarray, radius: float, z: float = 0.02) -> np.ndarray:

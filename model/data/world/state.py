@@ -4,7 +4,11 @@ closed-loop simulator exchange. Everything here is in the *global* frame (x east
 
 from __future__ import annotations
 
+import threading
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -72,6 +76,31 @@ class Layout:
     props: tuple[Prop, ...]
     # Lane centre lines the ego and agents drive along: name -> (N, 2) polyline.
     lanes: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+T = TypeVar("T")
+
+
+class PerLayout(Generic[T]):
+    """``build(layout)`` cached per Layout object: a scene's frames share one Layout, and a Layout (it holds
+    arrays) cannot key a dict by value. Keyed by identity with a weak reference, so an entry goes once its
+    Layout is collected; one lock, so a value is built once even when several threads ask at once."""
+
+    def __init__(self, build: Callable[[Layout], T]) -> None:
+        self._build = build
+        self._entries: dict[int, tuple[weakref.ref, T]] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, layout: Layout) -> T:
+        with self._lock:
+            entry = self._entries.get(id(layout))
+            if entry is not None and entry[0]() is layout:
+                return entry[1]
+            for key in [k for k, (ref, _) in self._entries.items() if ref() is None]:
+                del self._entries[key]
+            value = self._build(layout)
+            self._entries[id(layout)] = (weakref.ref(layout), value)
+            return value
 
 
 @dataclass(frozen=True)
