@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 import pytest
-from test_panels import backend, ui, wait_for  # noqa: F401  (backend, ui: the panel fixtures)
+from test_panels import backend, hold_heatmaps, ui, wait_for  # noqa: F401  (backend, ui: the panel fixtures)
 
 from app.mass import box_cells, mass_markdown, mass_shares, object_name
 from app.panels import CAPTION_PX, STALE_FAILED, stale_caption, stale_card
@@ -158,14 +157,7 @@ def test_the_map_panel_lists_objects_and_marks_a_recomputing_map_stale(ui, monke
     fresh = ui.map_image.image.copy()
 
     # Hold the recompute in the worker: the old map stays up, dimmed, its caption counting the wait.
-    release = threading.Event()
-    heatmap = ui.session.heatmap
-
-    def slow_heatmap(*args, **kwargs):
-        release.wait(30)
-        return heatmap(*args, **kwargs)
-
-    monkeypatch.setattr(ui.session, "heatmap", slow_heatmap)
+    release = hold_heatmaps(ui, monkeypatch)
     label = ui.map_image.label
     ui.method_dropdown.value = "rollout"
     assert np.array_equal(ui.map_image.image, stale_card(fresh, stale_caption("rollout", 0)))

@@ -95,6 +95,19 @@ def test_both_models_show_side_by_side_maps_and_difference(ui):
     assert ui.faithfulness.content.count(MAP_EXPLAINS) >= 2  # one line per model
 
 
+def hold_heatmaps(ui, monkeypatch) -> threading.Event:
+    """Make the tab's map recomputes wait (at most 30 s) until the returned event is set."""
+    release = threading.Event()
+    heatmap = ui.session.heatmap
+
+    def slow_heatmap(*args, **kwargs):
+        release.wait(30)
+        return heatmap(*args, **kwargs)
+
+    monkeypatch.setattr(ui.session, "heatmap", slow_heatmap)
+    return release
+
+
 def test_the_faithfulness_line_is_marked_stale_until_new_settings_are_scored(ui, monkeypatch):
     ui.question.value = "Is the road clear?"
     ui.ask_button.value = True
@@ -104,14 +117,7 @@ def test_the_faithfulness_line_is_marked_stale_until_new_settings_are_scored(ui,
     number = fresh.split(" for ", 1)[0]  # "**distilled** map explains the answer: yes (+0.12)"
 
     # Hold the new map and score in the worker: until they come the old number stays, marked stale.
-    release = threading.Event()
-    heatmap = ui.session.heatmap
-
-    def slow_heatmap(*args, **kwargs):
-        release.wait(30)
-        return heatmap(*args, **kwargs)
-
-    monkeypatch.setattr(ui.session, "heatmap", slow_heatmap)
+    release = hold_heatmaps(ui, monkeypatch)
     ui.layer_slider.value = (1, 1)
     stale = ui.faithfulness.content
     assert stale.startswith(f"{number} for the previous settings (mean, layers 0–1, whole answer)")
