@@ -143,12 +143,17 @@ class FaithState(enum.Enum):
     STALE = "stale"  # the settings changed: the score shown is of the previous ones, a new one is coming
 
 
+def layers_words(layers: range) -> str:
+    """A map's averaged layers as the viewer and the report name them: "layer 3" or "layers 0–5"."""
+    return f"layer {layers.start}" if len(layers) == 1 else f"layers {layers.start}–{layers[-1]}"
+
+
 def map_settings_words(method: str, layers: range | None, token_text: str | None) -> str:
     """The settings a map (and its score) was computed for, e.g. "mean, layers 0–5, whole answer".
     ``layers`` is None for the methods that always use every layer (rollout, relevancy, TAM)."""
     parts = [method]
     if layers is not None:
-        parts.append(f"layer {layers.start}" if len(layers) == 1 else f"layers {layers.start}–{layers[-1]}")
+        parts.append(layers_words(layers))
     if token_text is None:
         parts.append("whole answer")
     else:  # a whitespace token would otherwise show as empty quotes

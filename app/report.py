@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.chat import faithfulness_words, safe_text
+from app.chat import faithfulness_words, layers_words, safe_text
 from app.heatmap import (
     DIVERGING,
     TURBO,
@@ -312,11 +312,7 @@ def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid)
 
 
 def _layers_label(layers: range | None) -> str:
-    if layers is None:
-        return "layers not recorded"
-    if len(layers) == 1:
-        return f"layer {layers.start}"
-    return f"layers {layers.start}–{layers[-1]}"
+    return "layers not recorded" if layers is None else layers_words(layers)
 
 
 def _escape(text: str) -> str:
