@@ -182,9 +182,13 @@ class ScenarioReplay:
 def T_start_ego_from_global(replay: ScenarioReplay) -> np.ndarray:
     """(4, 4) the frame of the ego's rear axle at the scenario's start, where every model's run begins:
     the 3D view draws a replay in it, so the car at the view's origin is where the runs start."""
-    run = next(iter(replay.runs.values()))
-    x, y = run.ego_xy_global[0]
-    return invert_transform(make_transform(rot_z(float(run.ego_yaw_global[0])), (float(x), float(y), 0.0)))
+    return _T_ego_from_global(next(iter(replay.runs.values())), 0)
+
+
+def _T_ego_from_global(run: ModelReplay, k: int) -> np.ndarray:
+    """(4, 4) the frame of ``run``'s rear axle at its control step ``k``, on the ground."""
+    x, y = run.ego_xy_global[k]
+    return invert_transform(make_transform(rot_z(float(run.ego_yaw_global[k])), (float(x), float(y), 0.0)))
 
 
 def xy_global_to_start_ego(replay: ScenarioReplay, xy_global: np.ndarray, z: float = 0.0) -> np.ndarray:
@@ -263,10 +267,7 @@ def step_at(run: ModelReplay, t_s: float) -> ReplayStep:
 def hazard_box_at(replay: ScenarioReplay, run: ModelReplay, t_s: float) -> Box3D:
     """The hazard at ``t_s`` as a box in ``run``'s ego frame then: to outline on a map of that step."""
     k = int(np.argmin(np.abs(run.times_s - t_s)))
-    x, y = run.ego_xy_global[k]
-    T_ego_from_global = invert_transform(
-        make_transform(rot_z(float(run.ego_yaw_global[k])), (float(x), float(y), 0.0))
-    )
+    T_ego_from_global = _T_ego_from_global(run, k)
     center_global = np.array([*run.hazard_xy_global[k], replay.hazard_size_lwh[2] / 2])
     return Box3D(
         token=HAZARD,
