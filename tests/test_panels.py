@@ -109,9 +109,19 @@ def hold_heatmaps(ui, monkeypatch) -> threading.Event:
 
 
 def test_the_faithfulness_line_is_marked_stale_until_new_settings_are_scored(ui, monkeypatch):
+    turns = len(ui.session.conversation.turns)
     ui.question.value = "Is the road clear?"
     ui.ask_button.value = True
-    wait_for(lambda: ui.map_image.visible and "computing" not in ui.faithfulness.content)
+    # Settled on this answer: its turn is in, and the line holds scores, not the placeholder an earlier
+    # sample switch left nor the computing line.
+    wait_for(
+        lambda: (
+            len(ui.session.conversation.turns) > turns
+            and ui.map_image.visible
+            and MAP_EXPLAINS in ui.faithfulness.content
+            and "computing" not in ui.faithfulness.content
+        )
+    )
     fresh = ui.faithfulness.content
     assert "for mean, layers 0–1, whole answer" in fresh and "stale" not in fresh
     number = fresh.split(" for ", 1)[0]  # "**distilled** map explains the answer: yes (+0.12)"
