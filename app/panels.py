@@ -17,8 +17,10 @@ import functools
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -39,7 +41,15 @@ from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, bev_to_rgba
 from app.mass import mass_markdown, mass_shares
 from app.models import BASELINE, DISTILLED
 from app.overlays import camera_mosaic, overlay_sample
-from app.probes import OBJECT_QUESTIONS, CounterfactualView, MoveAlongLane, MoveTo, RemoveObject, TagLink
+from app.probes import (
+    OBJECT_QUESTIONS,
+    CounterfactualView,
+    MoveAlongLane,
+    MoveTo,
+    RemoveObject,
+    TagLink,
+    with_selected,
+)
 from app.questions import (
     CATEGORY_OPTIONS,
     NO_QUESTIONS,
@@ -60,7 +70,7 @@ from app.replay import (
     step_at,
     xy_global_to_start_ego,
 )
-from app.report import render_bev_image
+from app.report import BEV_IMAGE_PX, MapSource, NamedBox, render_bev_image
 from app.scene3d import SceneView, describe_box
 from app.session import (
     Backend,
@@ -76,6 +86,9 @@ from app.session import (
 )
 from model.data.sample import Box3D, DataError, Sample
 from model.lm.attribution import MapMethod
+
+if TYPE_CHECKING:  # viser does not export the modal's handle type
+    from viser._gui_handles import GuiModalHandle
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +109,20 @@ PENDING_CHARS = 300  # of the question being answered, echoed above the progress
 STALE_TICK_S = 1.0  # how often a stale map's banner updates its elapsed time
 STALE_GREY, STALE_KEEP = 150, 0.4  # a stale map is blended towards this grey, keeping this much of it
 STALE_FAILED = "new map failed: see the status line"
+ENLARGED_PX = 750  # a BEV map's side in the Enlarge map window: 2.5 times the panel's
+_MODAL_PADDING_PX = 60  # Mantine's modal body and viser's image box pad the image by about this much
+
+MapView = HeatmapView | CompareView  # what the Where it looked card shows: one model's map, or both
+
+
+@dataclass(frozen=True, eq=False)
+class EnlargedWindow:
+    """The open Enlarge map window's widgets."""
+
+    modal: GuiModalHandle
+    caption: viser.GuiMarkdownHandle
+    image: viser.GuiImageHandle
+    close_button: viser.GuiButtonHandle
 
 
 class TabUi:
@@ -137,6 +164,8 @@ class TabUi:
         # While new maps compute the shown card is dimmed under a banner that ticks the elapsed time;
         # the lock keeps the ticker from drawing a stale card over the new map.
         self._map_card: np.ndarray | None = None  # the card last drawn, undimmed
+        self._map_view: MapView | None = None  # what it was drawn from, for a redraw or enlarging
+        self.enlarged: EnlargedWindow | None = None
         self._stale_lock = threading.Lock()
         self._stale_since: float | None = None  # time.monotonic() the awaited recompute began
         self._stale_method = ""
@@ -326,6 +355,10 @@ class TabUi:
             # One picture: the map(s) with captions and colour bars (both models side by side plus
             # their difference when both answered).
             self.map_image = gui.add_image(np.full((2, 2, 3), 255, np.uint8), format="png", visible=False)
+            self.enlarge_button = gui.add_button(
+                "Enlarge map", icon=viser.Icon.ARROWS_MAXIMIZE, visible=False,
+                hint="the map card in a large window, drawn at a higher resolution",
+            )  # fmt: skip
             # The same map in words: each ground-truth object's share of its mass.
             self.map_objects = gui.add_markdown("", visible=False)
 
@@ -363,6 +396,7 @@ class TabUi:
             self.scene_view.set_world_visible(True)
         self.top_down_button.on_click(g(lambda _: self.scene_view.look_from_above()))
         self.export_button.on_click(g(lambda _: self._export()))
+        self.enlarge_button.on_click(g(lambda _: self._enlarge()))
         self.ask_about_button.on_click(g(lambda _: self._start_ask_about()))
         self.tag_dropdown.on_update(g(lambda _: self._quiet or self._select_tag(self.tag_dropdown.value)))
         self.remove_button.on_click(g(lambda _: self._start_probe("remove")))
@@ -545,7 +579,12 @@ class TabUi:
         self.session.select_box(box.token)
         self.box_details.content = describe_box(box)
         self._probe_buttons()
-        self._in_background(self._refresh_pictures)
+        self._in_background(self._refresh_selection)
+
+    def _refresh_selection(self) -> None:
+        """The selected object changed: it is marked in the cameras, the 3D view and on the map card."""
+        self._refresh_pictures()
+        self._redraw_map()
 
     # -- probes ---------------------------------------------------------------------------------
 
@@ -605,7 +644,7 @@ class TabUi:
         assert box is not None
         self.box_details.content = describe_box(box)
         self._probe_buttons()
-        self._in_background(self._refresh_pictures)
+        self._in_background(self._refresh_selection)
 
     def _refresh_tags(self) -> None:
         self._tags = self.session.ctags()
@@ -929,13 +968,51 @@ class TabUi:
             self._stale_since = None
             self.map_image.image = stale_card(self._map_card, STALE_FAILED)
 
-    def _show_map(self, card: np.ndarray, label: str) -> None:
-        """A freshly computed map card: it ends any stale marking (under the lock: no tick after it)."""
+    def _show_map(self, view: MapView, label: str) -> None:
+        """A freshly computed map's card: it ends any stale marking (under the lock: no tick after it)."""
+        card = map_card(view, self.session.selected_box)
         with self._stale_lock:
             self._stale_since = None
-            self._map_card = card
+            self._map_card, self._map_view = card, view
             self.map_image.image = card
             self.map_image.label = label
+        self.enlarge_button.visible = True
+
+    def _redraw_map(self) -> None:
+        """The shown map's card again, with the object now selected marked; a stale card stays dimmed
+        (the ticker draws the new one dimmed). Runs on the refresh thread, as ``_show_map`` does."""
+        view = self._map_view
+        if view is None:
+            return
+        card = map_card(view, self.session.selected_box)
+        with self._stale_lock:
+            self._map_card = card
+            if self._stale_since is None:
+                self.map_image.image = card
+
+    def _enlarge(self) -> None:
+        """Open the Enlarge map window on the map shown now (with Close; one window at a time)."""
+        view = self._map_view
+        if view is None:
+            self._say("ask a question about this key frame first: there is no map to enlarge")
+            return
+        with self._stale_lock:
+            stale = self._stale_since is not None
+        enlarged = enlarged_map(view, self.session.selected_box, stale)
+        self._close_enlarged()
+        gui = self.target.gui
+        with gui.add_modal(enlarged.title) as modal:
+            gui.add_html(enlarged_style(enlarged.image.shape[1]))
+            caption = gui.add_markdown(enlarged.caption)
+            image = gui.add_image(enlarged.image, format="png")
+            close_button = gui.add_button("Close", icon=viser.Icon.X)
+        close_button.on_click(self._guard(lambda _: self._close_enlarged()))
+        self.enlarged = EnlargedWindow(modal, caption, image, close_button)
+
+    def _close_enlarged(self) -> None:
+        window, self.enlarged = self.enlarged, None
+        if window is not None and not window.modal.closed:
+            window.modal.close()
 
     def _faith_pending(self, recompute: bool, views: list[HeatmapView]) -> None:
         """The faithfulness line while scores are computed. After a settings change (``recompute``) the
@@ -959,8 +1036,9 @@ class TabUi:
         if not session.has_heatmap():
             with self._stale_lock:
                 self._stale_since = None
-                self._map_card = None
+                self._map_card = self._map_view = None
             self.map_image.visible = False
+            self.enlarge_button.visible = False
             self.map_objects.visible = False
             self.ground_dropdown.visible = False
             self._faith_views = []
@@ -970,15 +1048,13 @@ class TabUi:
             return
         compare = session.compare(with_faithfulness=False)
         if compare is not None:
-            self._show_map(
-                _compare_card(compare), "baseline | distilled (shared scale) and distilled − baseline"
-            )
+            self._show_map(compare, "baseline | distilled (shared scale) and distilled − baseline")
             views = [compare.baseline, compare.distilled]
         else:
             view = session.heatmap(with_faithfulness=False)
             assert view is not None
             self._show_map(
-                _single_card(view),
+                view,
                 f"{view.model_name}: {view.method.value}"
                 + (f", token “{view.token_text.strip()}”" if view.token_text else ", whole answer"),
             )
@@ -1241,33 +1317,83 @@ def stale_caption(method: str, elapsed_s: float) -> str:
     return f"recomputing {method}... {elapsed_s:.0f} s"
 
 
-def _single_card(view: HeatmapView) -> np.ndarray:
+def map_card(view: MapView, selected: Box3D | None = None, px: int = BEV_IMAGE_PX) -> np.ndarray:
+    """The Where it looked card of ``view``, each BEV map ``px`` pixels a side (captions and colour bars
+    in proportion), with the objects the turn's c-tags name and the ``selected`` object marked."""
+    if isinstance(view, CompareView):
+        return _compare_card(view, with_selected(view.distilled.named, selected), px)
+    return _single_card(view, with_selected(view.named, selected), px)
+
+
+@dataclass(frozen=True, eq=False)
+class EnlargedMap:
+    """What the Enlarge map window shows."""
+
+    title: str
+    caption: str  # markdown: model(s) · method · answer token · layers, the question, what is marked
+    image: np.ndarray  # the map card at ENLARGED_PX a map
+
+
+def enlarged_map(view: MapView, selected: Box3D | None = None, stale: bool = False) -> EnlargedMap:
+    """``view``'s card drawn large (at ENLARGED_PX, not upscaled) with the caption saying what it is;
+    ``stale``: new settings are being computed, so the caption says this map is of the previous ones."""
+    if isinstance(view, CompareView):
+        shown, models = view.distilled, "baseline | distilled (shared scale) and distilled − baseline"
+        # The token at one position of both answers, as the token dropdown names it: "a / b" if they differ.
+        texts = [t.strip() for t in (view.baseline.token_text, view.distilled.token_text) if t is not None]
+        token = " / ".join(dict.fromkeys(texts)) if texts else None
+    else:
+        shown, models, token = view, view.model_name, view.token_text
+    source = MapSource(shown.method, token, shown.layers).label
+    lines = [f"**{escape_markdown(models)}** · {escape_markdown(source)}"]
+    if stale:
+        lines.insert(0, "_New settings are being computed: this is the map they replace._")
+    lines.append(f"**Q:** {escape_markdown(shown.question)}")
+    named = with_selected(shown.named, selected)
+    if named:
+        lines.append("Marked in yellow: " + ", ".join(escape_markdown(n.label) for n in named))
+    return EnlargedMap("Where it looked", "  \n".join(lines), map_card(view, selected, ENLARGED_PX))
+
+
+def enlarged_style(image_width: int) -> str:
+    """HTML for the Enlarge map window: viser's modal takes no size and Mantine's default (440 px) is
+    narrower than the map's own column, so the window carries a style that widens the modal holding it
+    to its image (at most the browser window; scoped by :has, and gone with the window)."""
+    width = image_width + _MODAL_PADDING_PX
+    return (
+        "<style>.mantine-Modal-content:has(.bevlm-enlarged) { flex: 0 0 auto !important; "
+        f"width: min(96vw, {width}px) !important; max-width: 96vw !important; }}"
+        '</style><div class="bevlm-enlarged"></div>'
+    )
+
+
+def _single_card(view: HeatmapView, named: Sequence[NamedBox], px: int) -> np.ndarray:
     """One BEV map (ego facing up) over its colour bar."""
-    scale = ColorScale(0.0, 1.0)
-    bev = render_bev_image(view.bev_map, scale, TURBO, view.grid, view.boxes)
-    return _stack([bev, _colorbar(TURBO, scale, "attention", bev.shape[1])], axis=0)
+    scale, zoom = ColorScale(0.0, 1.0), px / BEV_IMAGE_PX
+    bev = render_bev_image(view.bev_map, scale, TURBO, view.grid, view.boxes, named, px)
+    return _stack([bev, _colorbar(TURBO, scale, "attention", bev.shape[1], zoom)], axis=0)
 
 
-def _compare_card(compare: CompareView) -> np.ndarray:
+def _compare_card(compare: CompareView, named: Sequence[NamedBox], px: int) -> np.ndarray:
     """Baseline | distilled on their shared scale; below, the difference and both colour bars."""
     grid = compare.distilled.grid
     boxes = compare.distilled.boxes
-    base = render_bev_image(compare.baseline.bev_map, compare.scale, TURBO, grid, boxes)
-    dist = render_bev_image(compare.distilled.bev_map, compare.scale, TURBO, grid, boxes)
-    diff = render_bev_image(compare.difference, compare.diff_scale, DIVERGING, grid, boxes)
+    zoom = px / BEV_IMAGE_PX
+    base = render_bev_image(compare.baseline.bev_map, compare.scale, TURBO, grid, boxes, named, px)
+    dist = render_bev_image(compare.distilled.bev_map, compare.scale, TURBO, grid, boxes, named, px)
+    diff = render_bev_image(compare.difference, compare.diff_scale, DIVERGING, grid, boxes, named, px)
     w = base.shape[1]
-    top = _stack([_captioned(base, "baseline"), _captioned(dist, "distilled")], axis=1)
+    top = _stack([_captioned(base, "baseline", zoom), _captioned(dist, "distilled", zoom)], axis=1)
     bars = _stack(
         [
-            _colorbar(TURBO, compare.scale, "attention (both maps)", w),
-            np.full((24, w, 3), 255, np.uint8),
-            _colorbar(DIVERGING, compare.diff_scale, "difference", w),
+            _colorbar(TURBO, compare.scale, "attention (both maps)", w, zoom),
+            np.full((round(24 * zoom), w, 3), 255, np.uint8),
+            _colorbar(DIVERGING, compare.diff_scale, "difference", w, zoom),
         ],
         axis=0,
     )
-    bottom = _stack(
-        [_captioned(diff, "distilled - baseline"), _top_aligned(bars, diff.shape[0] + CAPTION_PX)], axis=1
-    )
+    captioned_diff = _captioned(diff, "distilled - baseline", zoom)
+    bottom = _stack([captioned_diff, _top_aligned(bars, captioned_diff.shape[0], zoom)], axis=1)
     return _stack([top, bottom], axis=0)
 
 
@@ -1276,17 +1402,21 @@ _GAP_PX = 10
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def _captioned(image: np.ndarray, text: str) -> np.ndarray:
-    strip = np.full((CAPTION_PX, image.shape[1], 3), 255, np.uint8)
-    cv2.putText(strip, text, (4, 18), _FONT, 0.55, (40, 40, 40), 1, cv2.LINE_AA)
+def _captioned(image: np.ndarray, text: str, zoom: float = 1.0) -> np.ndarray:
+    """``image`` under a white strip with ``text``; ``zoom``: strip and text for a map that many times
+    BEV_IMAGE_PX."""
+    strip = np.full((round(CAPTION_PX * zoom), image.shape[1], 3), 255, np.uint8)
+    org = (round(4 * zoom), round(18 * zoom))
+    cv2.putText(strip, text, org, _FONT, 0.55 * zoom, (40, 40, 40), max(1, round(zoom)), cv2.LINE_AA)
     return np.concatenate([strip, image], axis=0)
 
 
-def _top_aligned(image: np.ndarray, height: int) -> np.ndarray:
+def _top_aligned(image: np.ndarray, height: int, zoom: float) -> np.ndarray:
+    """``image`` in a white column ``height`` tall, below an empty caption strip (of ``zoom``): it then
+    lines up with a captioned map beside it."""
+    strip = np.full((round(CAPTION_PX * zoom), image.shape[1], 3), 255, np.uint8)
     pad = np.full((max(0, height - image.shape[0]), image.shape[1], 3), 255, np.uint8)
-    return np.concatenate([np.full((CAPTION_PX, image.shape[1], 3), 255, np.uint8), image, pad], axis=0)[
-        :height
-    ]
+    return np.concatenate([strip, image, pad], axis=0)[:height]
 
 
 def _stack(images: list[np.ndarray], axis: int) -> np.ndarray:
@@ -1305,16 +1435,17 @@ def _stack(images: list[np.ndarray], axis: int) -> np.ndarray:
     return np.concatenate(padded, axis=axis)
 
 
-def _colorbar(cmap: Colormap, scale: ColorScale, title: str, width: int) -> np.ndarray:
-    """A labelled horizontal colour bar: the ramp, then min, title and max underneath."""
-    bar_h, text_h = 14, 22
+def _colorbar(cmap: Colormap, scale: ColorScale, title: str, width: int, zoom: float = 1.0) -> np.ndarray:
+    """A labelled horizontal colour bar: the ramp, then min, title and max underneath; ``zoom``: ramp
+    and text for a map that many times BEV_IMAGE_PX, so its numbers stay legible beside it."""
+    bar_h, text_h = round(14 * zoom), round(22 * zoom)
     image = np.full((bar_h + text_h, width, 3), 255, np.uint8)
     image[:bar_h] = cmap.lut_rgb[np.linspace(0, 255, width).astype(np.intp)][None]
-    fs, color, y = 0.45, (60, 60, 60), bar_h + 16
+    fs, color, y, line = 0.45 * zoom, (60, 60, 60), bar_h + round(16 * zoom), max(1, round(zoom))
     low, high = f"{scale.vmin:.2g}", f"{scale.vmax:.2g}"
-    cv2.putText(image, low, (1, y), _FONT, fs, color, 1, cv2.LINE_AA)
-    (tw, _), _ = cv2.getTextSize(high, _FONT, fs, 1)
-    cv2.putText(image, high, (width - tw - 1, y), _FONT, fs, color, 1, cv2.LINE_AA)
-    (tw, _), _ = cv2.getTextSize(title, _FONT, fs, 1)
-    cv2.putText(image, title, ((width - tw) // 2, y), _FONT, fs, color, 1, cv2.LINE_AA)
+    cv2.putText(image, low, (1, y), _FONT, fs, color, line, cv2.LINE_AA)
+    (tw, _), _ = cv2.getTextSize(high, _FONT, fs, line)
+    cv2.putText(image, high, (width - tw - 1, y), _FONT, fs, color, line, cv2.LINE_AA)
+    (tw, _), _ = cv2.getTextSize(title, _FONT, fs, line)
+    cv2.putText(image, title, ((width - tw) // 2, y), _FONT, fs, color, line, cv2.LINE_AA)
     return image

@@ -28,6 +28,7 @@ import numpy as np
 
 from app.heatmap import ColorScale
 from app.overlays import box_segments_px
+from app.report import NamedBox
 from model.data.drivelm import ObjectTag, format_tag, parse_tag
 from model.data.geometry import (
     BevGrid,
@@ -467,6 +468,32 @@ def link_tags(texts: list[tuple[str, str]], sample: Sample) -> list[TagLink]:
                 links.append(TagLink(tag, source, box_token))
             start = text.find("<c", start + 2)
     return links
+
+
+SELECTED_LABEL = "selected"  # a BEV map's label of the selected object no c-tag names
+
+
+def tagged_boxes(links: Sequence[TagLink], boxes: Sequence[Box3D]) -> tuple[NamedBox, ...]:
+    """The boxes of ``boxes`` that ``links`` name, once each in the order first named, labelled with
+    their tags' object numbers ("c1"; "c1/c3" when two tags name one box): what the BEV maps mark."""
+    labels: dict[str, list[str]] = {}  # box token -> its tags' labels
+    for link in links:
+        if link.box_token is not None:
+            label = f"c{link.tag.index}"
+            tags = labels.setdefault(link.box_token, [])
+            if label not in tags:
+                tags.append(label)
+    by_token = {b.token: b for b in boxes}
+    return tuple(
+        NamedBox("/".join(tags), by_token[token]) for token, tags in labels.items() if token in by_token
+    )
+
+
+def with_selected(named: Sequence[NamedBox], selected: Box3D | None) -> tuple[NamedBox, ...]:
+    """``named`` and the ``selected`` box too (as SELECTED_LABEL), unless a c-tag names it already."""
+    if selected is None or any(n.box.token == selected.token for n in named):
+        return tuple(named)
+    return (*named, NamedBox(SELECTED_LABEL, selected))
 
 
 def draw_tags(

@@ -41,12 +41,25 @@ REPORT_TILE_SIZE = (480, 270)  # per camera in the mosaic; keeps a report of ~20
 BEV_IMAGE_PX = 300  # rendered side of a BEV map
 RING_STEP_M = 10.0  # distance rings around the ego on a BEV map
 RING_RGB = (235, 235, 235)
+# A named or selected object: the yellow the cameras and the 3D view highlight it in, thicker than the
+# class outlines, over a dark under-stroke so it reads over any heatmap colour.
+NAMED_RGB = (255, 230, 0)
 # Colour bar under each map: cv2's simplex font at this scale draws digits 14 px tall, legible at 1:1.
 _BAR_FONT, _BAR_FONT_SCALE = cv2.FONT_HERSHEY_SIMPLEX, 0.65
 _BAR_STRIP_PX, _BAR_MARGIN_PX = 14, 8
+_MAP_FONT = cv2.FONT_HERSHEY_SIMPLEX  # ring and object labels on a map
 _REPO_ROOT = Path(__file__).resolve().parents[1]
 # The browser itself refuses scripts and any outside fetch, whatever a question contains.
 _CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+@dataclass(frozen=True)
+class NamedBox:
+    """An object marked on every BEV map over the ground-truth outlines: one a question (or an answer)
+    names by its c-tag, labelled with the tag ("c1"), or the one the user selected ("selected")."""
+
+    label: str
+    box: Box3D  # ego frame
 
 
 @dataclass(frozen=True)
@@ -104,6 +117,7 @@ class ReportEntry:
     ground_truth: str | None = None
     bev_extent: BevGrid = field(default_factory=BevGrid)  # metric range of the maps (ego marker)
     boxes: tuple[Box3D, ...] = ()  # the key frame's ground truth (ego frame), outlined on every map
+    named: tuple[NamedBox, ...] = ()  # the objects the turn's c-tags name, marked on every map
     key_frame: KeyFramePosition | None = None  # None: not known
     map_source: MapSource = field(default_factory=MapSource)
 
@@ -153,7 +167,8 @@ figcaption {{ font-size: 0.9em; color: #555; max-width: {BEV_IMAGE_PX}px; }}
 <body>
 <h1>{_escape(title)}</h1>
 <p class="small">Exported {when} (UTC) from code commit <code>{_escape(commit)}</code>. BEV maps: ego at the
-white triangle, facing up; ground-truth boxes outlined; layers numbered from 0 as in the viewer.</p>
+white triangle, facing up; ground-truth boxes outlined; the objects a question or answer names by c-tag
+outlined in yellow with their tag; layers numbered from 0 as in the viewer.</p>
 {body}
 </body>
 </html>
@@ -197,7 +212,9 @@ def _entry_html(number: int, entry: ReportEntry) -> str:
         source = entry.map_source.label
         for name, bev_map in maps:
             parts.append(
-                _bev_figure(f"{name} · {source}", bev_map, scale, TURBO, entry.bev_extent, entry.boxes)
+                _bev_figure(
+                    f"{name} · {source}", bev_map, scale, TURBO, entry.bev_extent, entry.boxes, entry.named
+                )
             )
         if len(maps) == 2:
             (name0, map0), (name1, map1) = maps
@@ -210,6 +227,7 @@ def _entry_html(number: int, entry: ReportEntry) -> str:
                     DIVERGING,
                     entry.bev_extent,
                     entry.boxes,
+                    entry.named,
                 )
             )
         parts.append("</div>")
@@ -224,8 +242,10 @@ def _bev_figure(
     cmap: Colormap,
     extent: BevGrid,
     boxes: Sequence[Box3D] = (),
+    named: Sequence[NamedBox] = (),
 ) -> str:
-    image = np.vstack([render_bev_image(bev_map, scale, cmap, extent, boxes), colour_bar(scale, cmap)])
+    bev = render_bev_image(bev_map, scale, cmap, extent, boxes, named)
+    image = np.vstack([bev, colour_bar(scale, cmap)])
     return (
         f'<figure><img alt="{_escape(caption)}" src="{_data_uri(image, ".png")}">'
         f"<figcaption>{_escape(caption)}</figcaption></figure>"
@@ -260,55 +280,99 @@ def render_bev_image(
     cmap: Colormap = TURBO,
     extent: BevGrid | None = None,
     boxes: Sequence[Box3D] = (),
+    named: Sequence[NamedBox] = (),
+    px: int = BEV_IMAGE_PX,
 ) -> np.ndarray:
-    """(rows, cols) map -> (BEV_IMAGE_PX, BEV_IMAGE_PX, 3) RGB, ego facing up, with the ego drawn as a
-    white triangle at its position in ``extent``'s range and the footprints of ``boxes`` (ground truth,
-    ego frame) outlined in their class colours, so one can see whether the attention lies on them."""
+    """(rows, cols) map -> (px, px, 3) RGB, ego facing up, with the ego drawn as a white triangle at its
+    position in ``extent``'s range, the footprints of ``boxes`` (ground truth, ego frame) outlined in
+    their class colours, so one can see whether the attention lies on them, and each of ``named`` over
+    them in yellow with its label, so the object a question is about is found at a glance.
+
+    Strokes and text scale with ``px`` against BEV_IMAGE_PX: a larger image is drawn at its own
+    resolution, looking like the normal one, not upscaled from it."""
+    zoom = px / BEV_IMAGE_PX
     rgb, _ = colorize(bev_map, scale, cmap)  # (rows, cols, 3)
-    image = cv2.resize(rgb, (BEV_IMAGE_PX, BEV_IMAGE_PX), interpolation=cv2.INTER_NEAREST)
+    image = cv2.resize(rgb, (px, px), interpolation=cv2.INTER_NEAREST)
     extent = extent if extent is not None else BevGrid()
     # Pixel of the ego origin: the fraction of the range in front of / left of it.
-    v = extent.x_range[1] / (extent.x_range[1] - extent.x_range[0]) * BEV_IMAGE_PX
-    u = extent.y_range[1] / (extent.y_range[1] - extent.y_range[0]) * BEV_IMAGE_PX
-    _draw_distance_rings(image, extent, (u, v))
-    _draw_footprints(image, boxes, extent)
-    triangle = np.array([[u, v - 8], [u - 5, v + 6], [u + 5, v + 6]], dtype=np.int32)
+    v = extent.x_range[1] / (extent.x_range[1] - extent.x_range[0]) * px
+    u = extent.y_range[1] / (extent.y_range[1] - extent.y_range[0]) * px
+    _draw_distance_rings(image, extent, (u, v), zoom)
+    _draw_footprints(image, boxes, extent, zoom)
+    _draw_named(image, named, extent, zoom)
+    triangle = np.array(
+        [[u, v - 8 * zoom], [u - 5 * zoom, v + 6 * zoom], [u + 5 * zoom, v + 6 * zoom]], dtype=np.int32
+    )
     cv2.fillPoly(image, [triangle], (255, 255, 255))
-    cv2.polylines(image, [triangle], True, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.polylines(image, [triangle], True, (0, 0, 0), _stroke(1, zoom), cv2.LINE_AA)
     return image
 
 
-def _draw_distance_rings(image: np.ndarray, extent: BevGrid, ego_uv: tuple[float, float]) -> None:
+def _draw_distance_rings(
+    image: np.ndarray, extent: BevGrid, ego_uv: tuple[float, float], zoom: float
+) -> None:
     """Thin light rings every RING_STEP_M metres around the ego, every other one labelled, in place: a map
     then reads in metres (how far out the attention lies) without a separate scale."""
     px_per_m_v = image.shape[0] / (extent.x_range[1] - extent.x_range[0])
     px_per_m_u = image.shape[1] / (extent.y_range[1] - extent.y_range[0])
     reach_m = max(abs(r) for r in (*extent.x_range, *extent.y_range))
     center = (round(ego_uv[0]), round(ego_uv[1]))
+    font_scale, line = 0.45 * zoom, _stroke(1, zoom)
     for k in range(1, int(reach_m // RING_STEP_M) + 1):
         axes = (round(k * RING_STEP_M * px_per_m_u), round(k * RING_STEP_M * px_per_m_v))
-        cv2.ellipse(image, center, axes, 0, 0, 360, RING_RGB, 1, cv2.LINE_AA)
+        cv2.ellipse(image, center, axes, 0, 0, 360, RING_RGB, line, cv2.LINE_AA)
         top = center[1] - axes[1]
-        if k % 2 == 0 and top >= 16:  # the label just inside the ring's top, where the image has it
-            text, org = f"{k * RING_STEP_M:g} m", (center[0] + 3, top + 14)
-            cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(image, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, RING_RGB, 1, cv2.LINE_AA)
+        if k % 2 == 0 and top >= 16 * zoom:  # the label just inside the ring's top, where the image has it
+            text, org = f"{k * RING_STEP_M:g} m", (center[0] + round(3 * zoom), top + round(14 * zoom))
+            cv2.putText(image, text, org, _MAP_FONT, font_scale, (0, 0, 0), 3 * line, cv2.LINE_AA)
+            cv2.putText(image, text, org, _MAP_FONT, font_scale, RING_RGB, line, cv2.LINE_AA)
 
 
-def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid) -> None:
+def _draw_footprints(image: np.ndarray, boxes: Sequence[Box3D], extent: BevGrid, zoom: float) -> None:
     """Outline each box's footprint on ``image`` (a BEV picture of ``extent``, ego facing up) in place:
     a dark under-stroke, then the class colour on top, legible over any heatmap colour."""
+    for box in boxes:
+        polygon = _footprint_px(image, box, extent)
+        cv2.polylines(image, [polygon], True, (0, 0, 0), _stroke(4, zoom), cv2.LINE_AA)
+        cv2.polylines(image, [polygon], True, box_color(box), _stroke(2, zoom), cv2.LINE_AA)
+
+
+def _draw_named(image: np.ndarray, named: Sequence[NamedBox], extent: BevGrid, zoom: float) -> None:
+    """Each named box's footprint in thick yellow over a dark under-stroke, its label beside it, in place.
+    The label sits on the footprint's side away from the ego (above it when ahead, below when behind),
+    where it never hides the ego marker, and is kept inside the image."""
+    font_scale, text_line = 0.6 * zoom, _stroke(2, zoom)
+    for item in named:
+        polygon = _footprint_px(image, item.box, extent)
+        cv2.polylines(image, [polygon], True, (0, 0, 0), _stroke(8, zoom), cv2.LINE_AA)
+        cv2.polylines(image, [polygon], True, NAMED_RGB, _stroke(4, zoom), cv2.LINE_AA)
+        (text_w, text_h), _ = cv2.getTextSize(item.label, _MAP_FONT, font_scale, text_line)
+        gap = round(6 * zoom)
+        top, bottom = int(polygon[:, 1].min()), int(polygon[:, 1].max())
+        above = item.box.center_ego[0] >= 0.0 and top - gap - text_h >= 0
+        y = top - gap if above else bottom + gap + text_h
+        x = min(max(int(polygon[:, 0].min()), gap), image.shape[1] - text_w - gap)
+        y = min(max(y, text_h + gap), image.shape[0] - gap)
+        cv2.putText(image, item.label, (x, y), _MAP_FONT, font_scale, (0, 0, 0), 3 * text_line, cv2.LINE_AA)
+        cv2.putText(image, item.label, (x, y), _MAP_FONT, font_scale, NAMED_RGB, text_line, cv2.LINE_AA)
+
+
+def _footprint_px(image: np.ndarray, box: Box3D, extent: BevGrid) -> np.ndarray:
+    """(4, 2) int32 pixel (column, row) corners of ``box``'s footprint on ``image``, a BEV picture of
+    ``extent`` with the ego facing up."""
     px_per_m_v = image.shape[0] / (extent.x_range[1] - extent.x_range[0])
     px_per_m_u = image.shape[1] / (extent.y_range[1] - extent.y_range[0])
-    for box in boxes:
-        corners_ego = footprints(
-            np.asarray(box.center_ego[:2])[None], np.array([box.yaw_ego]), *box.size_lwh[:2]
-        )[0]  # (4, 2) ego x, y
-        u = (extent.y_range[1] - corners_ego[:, 1]) * px_per_m_u  # image column: ego +y is left
-        v = (extent.x_range[1] - corners_ego[:, 0]) * px_per_m_v  # image row: ego +x is up
-        polygon = np.round(np.stack([u, v], axis=1)).astype(np.int32)
-        cv2.polylines(image, [polygon], True, (0, 0, 0), 4, cv2.LINE_AA)
-        cv2.polylines(image, [polygon], True, box_color(box), 2, cv2.LINE_AA)
+    corners_ego = footprints(
+        np.asarray(box.center_ego[:2])[None], np.array([box.yaw_ego]), *box.size_lwh[:2]
+    )[0]  # (4, 2) ego x, y
+    u = (extent.y_range[1] - corners_ego[:, 1]) * px_per_m_u  # image column: ego +y is left
+    v = (extent.x_range[1] - corners_ego[:, 0]) * px_per_m_v  # image row: ego +x is up
+    return np.round(np.stack([u, v], axis=1)).astype(np.int32)
+
+
+def _stroke(width: int, zoom: float) -> int:
+    """A line ``width`` px wide on a BEV_IMAGE_PX image, on one ``zoom`` times as large."""
+    return max(1, round(width * zoom))
 
 
 def _layers_label(layers: range | None) -> str:

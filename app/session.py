@@ -53,6 +53,7 @@ from app.probes import (
     pick_box,
     pixel_ray_ego,
     render_edited,
+    tagged_boxes,
 )
 from app.qa import Progress, QaAnswer, QaBusy, QaLimits, QaRefused, QaService
 from app.replay import (
@@ -63,7 +64,7 @@ from app.replay import (
     ScenarioReplay,
     ScenarioReplayer,
 )
-from app.report import KeyFramePosition, MapSource, ModelAnswer, ReportEntry, build_report
+from app.report import KeyFramePosition, MapSource, ModelAnswer, NamedBox, ReportEntry, build_report
 from model.data.answers import parse_yes_no
 from model.data.drivelm import QA_CATEGORIES, DriveLMFile, KeyFrame, load_drivelm
 from model.data.geometry import BevGrid, ViewSectors
@@ -183,6 +184,8 @@ class HeatmapView:
     bev_share: float  # fraction of the attention/relevance that lands on BEV tokens at all
     sectors: ViewSectors  # the sample's view sectors, naming each box's direction
     boxes: tuple[Box3D, ...] = ()  # the sample's ground truth (ego frame), outlined on the map
+    named: tuple[NamedBox, ...] = ()  # the boxes the turn's c-tags name, marked on the map
+    question: str = ""  # the turn's question, which the map answers
 
 
 @dataclass(frozen=True, eq=False)
@@ -779,6 +782,8 @@ class Session:
             bev_share=share,
             boxes=tuple(sample.boxes),
             sectors=view_sectors(sample),
+            named=tagged_boxes(self._tag_links(record), sample.boxes),
+            question=record.result.question,
         )
 
     def compare(self, with_faithfulness: bool = True) -> CompareView | None:
@@ -928,6 +933,7 @@ class Session:
                     ground_truth=result.ground_truth,
                     bev_extent=grid,
                     boxes=tuple(sample.boxes),
+                    named=tagged_boxes(self._tag_links(record), sample.boxes),
                     key_frame=key_frame,
                     map_source=source,
                 )
@@ -1061,14 +1067,15 @@ class Session:
         """The c-tags of the latest turn on the shown sample (question, answers, ground truth), each
         linked to the box it names."""
         record = self._current_record()
-        token = self.sample_token
-        if record is None or token is None:
-            return []
+        return [] if record is None else self._tag_links(record)
+
+    def _tag_links(self, record: _TurnRecord) -> list[TagLink]:
+        """The c-tags of ``record``'s question, answers and ground truth, linked to its key frame's boxes."""
         result = record.result
         texts = [("question", result.question)] + [(a.model_name, a.text) for a in result.answers]
         if result.ground_truth:
             texts.append(("ground truth", result.ground_truth))
-        return link_tags(texts, self.backend.sample(token))
+        return link_tags(texts, self.backend.sample(result.sample_token))
 
     def box_at_pixel(self, camera_name: str, u: float, v: float) -> Box3D | None:
         """The nearest box the ray through pixel (u, v) of a camera (dataset size) hits, or None."""

@@ -13,8 +13,11 @@ import viser
 from test_session import YES_NO_Q, make_backend, write_tiny_split
 
 from app.chat import MAP_EXPLAINS, escape_markdown
+from app.heatmap import DIVERGING, TURBO
 from app.overlays import CLASS_COLORS
-from app.panels import NO_BOX, WHOLE_ANSWER, TabUi
+from app.panels import ENLARGED_PX, NO_BOX, WHOLE_ANSWER, TabUi
+from app.probes import SELECTED_LABEL, box_tag, object_question
+from app.report import BEV_IMAGE_PX, NAMED_RGB
 from app.session import Backend
 
 
@@ -91,8 +94,82 @@ def test_both_models_show_side_by_side_maps_and_difference(ui):
     wait_for(lambda: "**baseline:**" in ui.conversation.content and not ui.ask_button.disabled)
     wait_for(lambda: ui.ground_dropdown.visible)  # the last widget the refresh writes
     assert ui.map_image.visible and "distilled − baseline" in ui.map_image.label
-    assert ui.map_image.image.shape[1] > 2 * 300  # two 300 px maps (report.BEV_IMAGE_PX) side by side
+    assert ui.map_image.image.shape[1] > 2 * BEV_IMAGE_PX  # two maps side by side
     assert ui.faithfulness.content.count(MAP_EXPLAINS) >= 2  # one line per model
+    # Enlarged: the same card, each map drawn ENLARGED_PX a side, the difference's bar included.
+    ui.enlarge_button.value = True
+    large = ui.enlarged.image.image
+    assert large.shape[1] > 2 * ENLARGED_PX and large.shape[0] > 2 * ENLARGED_PX
+    assert np.all(large == DIVERGING.lut_rgb[255], axis=2).any()
+    assert ui.enlarged.caption.content.startswith(f"**{escape_markdown('baseline | distilled')}")
+
+
+def named_pixels(image: np.ndarray) -> int:
+    """How many pixels of ``image`` are in the yellow of a named or selected object."""
+    return int(np.all(image == NAMED_RGB, axis=2).sum())
+
+
+def ask_and_wait(ui: TabUi, question: str) -> None:
+    """Ask ``question`` as a user would and wait until its map is drawn."""
+    ui.question.value = question
+    ui.ask_button.value = True
+    wait_for(lambda: ui._map_view is not None and ui._map_view.question == question)
+
+
+def test_the_object_a_question_names_and_the_selected_one_are_marked_on_the_map(ui):
+    ask_and_wait(ui, "Is the road clear?")
+    assert named_pixels(ui.map_image.image) == 0  # no c-tag, nothing selected: nothing in yellow
+
+    sample = ui.session.view().sample
+    named, other = sorted(sample.boxes, key=lambda b: b.distance)[:2]
+    ask_and_wait(ui, object_question(0, box_tag(sample, named)))
+    assert [(n.label, n.box.token) for n in ui._map_view.named] == [("c1", named.token)]
+    marked = named_pixels(ui.map_image.image)
+    assert marked > 20
+
+    # Selecting another object marks it too, on the card shown (no new map is computed).
+    ui.show_box_details(other)
+    wait_for(lambda: named_pixels(ui.map_image.image) > marked + 20)
+    assert ui.session.selected_box.token == other.token
+
+
+def test_enlarge_map_opens_the_current_map_drawn_large(ui):
+    assert not ui.enlarge_button.visible  # no map yet
+    ui.enlarge_button.value = True
+    assert ui.enlarged is None and "no map to enlarge" in ui.status.content
+    ask_and_wait(ui, "Is the road clear?")
+    assert ui.enlarge_button.visible
+    ui.show_box_details(ui.scene_view.shown_boxes[0])
+    wait_for(lambda: named_pixels(ui.map_image.image) > 0)
+
+    ui.enlarge_button.value = True  # a click: the window opens in the callback
+    window = ui.enlarged
+    assert window is not None and not window.modal.closed
+    card, large = ui.map_image.image, window.image.image
+    assert large.shape[0] > 2 * card.shape[0] and large.shape[1] > 2 * card.shape[1]
+    assert large.shape[1] == ENLARGED_PX  # one map across, drawn at that size, not scaled up
+    assert named_pixels(large) > 4 * named_pixels(card)  # the selected object is marked there too
+    # The colour bar under the map runs the colour map end to end, its numbers drawn large.
+    bar = large[ENLARGED_PX:]
+    strip_rows = np.nonzero(np.all(bar == TURBO.lut_rgb[0], axis=2).any(axis=1))[0]
+    assert strip_rows.size and np.all(bar == TURBO.lut_rgb[255], axis=2).any()
+    text_rows = np.nonzero((bar[strip_rows.max() + 2 :].max(axis=2) < 128).any(axis=1))[0]
+    assert text_rows.max() - text_rows.min() + 1 >= 20
+    caption = window.caption.content
+    assert "**distilled** · mean · whole answer · layers 0–1" in caption
+    assert "Is the road clear?" in caption and f"Marked in yellow: {SELECTED_LABEL}" in caption
+
+    # After a settings change, enlarging shows the new map (and the old window is gone).
+    ui.method_dropdown.value = "rollout"
+    wait_for(lambda: "rollout" in (ui.map_image.label or "") and ui._stale_since is None)
+    ui.enlarge_button.value = True
+    assert window.modal.closed and ui.enlarged is not window
+    assert "**distilled** · rollout · whole answer" in ui.enlarged.caption.content
+    assert not np.array_equal(ui.enlarged.image.image, large)
+
+    modal = ui.enlarged.modal
+    ui.enlarged.close_button.value = True
+    assert modal.closed and ui.enlarged is None
 
 
 def hold_heatmaps(ui, monkeypatch) -> threading.Event:

@@ -15,19 +15,24 @@ import pytest
 from test_session import YES_NO_Q, make_backend, write_tiny_split
 
 from app.heatmap import DIVERGING, TURBO, ColorScale
+from app.probes import box_tag, object_question
 from app.report import (
     BEV_IMAGE_PX,
+    NAMED_RGB,
     KeyFramePosition,
     MapSource,
     ModelAnswer,
+    NamedBox,
     ReportEntry,
     build_report,
     code_commit,
     colour_bar,
+    render_bev_image,
 )
 from app.session import SessionError
+from model.data.geometry import BevGrid
 from model.data.rig import make_rig
-from model.data.sample import load_rgb
+from model.data.sample import Box3D, load_rgb
 from model.lm.attribution import MapMethod
 
 
@@ -84,6 +89,19 @@ def _decode(src: str) -> np.ndarray:
     """A data URI's image as RGB."""
     raw = np.frombuffer(base64.b64decode(src.split(",", 1)[1]), np.uint8)
     return cv2.imdecode(raw, cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def _box(token: str, x: float, y: float, category: str = "vehicle.car") -> Box3D:
+    """A 12 m x 6 m box at ego (x, y), its length along ego x."""
+    return Box3D(
+        token=token, center_ego=np.array([x, y, 0.8]), size_lwh=np.array([12.0, 6.0, 1.6]), yaw_ego=0.0,
+        category=category, attributes=(), velocity_ego=np.zeros(2), instance_token=token,
+    )  # fmt: skip
+
+
+def _named_pixels(image: np.ndarray) -> np.ndarray:
+    """(rows, cols) bool: the pixels in the named-object yellow."""
+    return np.all(image == NAMED_RGB, axis=2)
 
 
 def _two_model_entry(tmp_path: Path, **fields) -> ReportEntry:
@@ -177,6 +195,96 @@ def test_bev_maps_outline_the_ground_truth_footprints() -> None:
     )
     colours = {tuple(int(c) for c in drawn[r, k]) for r, k in zip(rows, cols, strict=True)}
     assert CLASS_COLORS["car"] in colours
+
+
+def test_a_named_object_is_outlined_in_yellow_at_its_footprint_with_its_tag() -> None:
+    grid = BevGrid(rows=10, cols=10)  # ±51.2 m, the ego at the centre
+    car, other = _box("car", 25.6, -10.24), _box("other", -30.0, 20.0, "human.pedestrian.adult")
+    heat = np.random.default_rng(0).random((10, 10))  # a heatmap under it: the yellow must not be its
+    plain = render_bev_image(heat, ColorScale(0.0, 1.0), extent=grid, boxes=[car, other])
+    marked = render_bev_image(
+        heat, ColorScale(0.0, 1.0), extent=grid, boxes=[car, other], named=[NamedBox("c1", car)]
+    )
+    assert not _named_pixels(plain).any()  # nothing named: no yellow anywhere
+    rows, cols = np.nonzero(_named_pixels(marked))
+    px_per_m = BEV_IMAGE_PX / 102.4
+    # The footprint in pixels: 12 m along ego x (rows) and 6 m along ego y (columns) around the car.
+    top, bottom = (51.2 - 25.6 - 6.0) * px_per_m, (51.2 - 25.6 + 6.0) * px_per_m
+    left, right = (51.2 + 10.24 - 3.0) * px_per_m, (51.2 + 10.24 + 3.0) * px_per_m
+    stroke = 4  # the yellow stroke's half width and anti-aliasing
+    outline = (
+        (rows >= top - stroke)
+        & (rows <= bottom + stroke)
+        & (cols >= left - stroke)
+        & (cols <= right + stroke)
+    )
+    # The outline runs along all four edges and leaves the footprint's inside (the map) showing.
+    near = {
+        "top": np.abs(rows - top) <= stroke, "bottom": np.abs(rows - bottom) <= stroke,
+        "left": np.abs(cols - left) <= stroke, "right": np.abs(cols - right) <= stroke,
+    }  # fmt: skip
+    for edge, on_edge in near.items():
+        assert (outline & on_edge).sum() >= 5, edge
+    inside = (
+        (rows > top + stroke) & (rows < bottom - stroke) & (cols > left + stroke) & (cols < right - stroke)
+    )
+    assert not inside.any()
+    # Everything yellow off the outline is the tag's label, just above the footprint; the other box's
+    # footprint (lower left of the ego) has none.
+    label = ~outline
+    assert label.sum() >= 10
+    assert rows[label].max() < top and rows[label].min() > top - 30
+    assert abs(cols[label].min() - left) <= stroke
+    other_rows = slice(round((51.2 + 30.0 - 6.0) * px_per_m) - 8, round((51.2 + 30.0 + 6.0) * px_per_m) + 8)
+    other_cols = slice(round((51.2 - 20.0 - 3.0) * px_per_m) - 8, round((51.2 - 20.0 + 3.0) * px_per_m) + 8)
+    assert not _named_pixels(marked)[other_rows, other_cols].any()
+    assert np.array_equal(marked[other_rows, other_cols], plain[other_rows, other_cols])
+
+
+def test_the_tag_label_sits_on_the_footprint_side_away_from_the_ego() -> None:
+    grid = BevGrid(rows=10, cols=10)
+    px_per_m = BEV_IMAGE_PX / 102.4
+    for x_m in (25.6, -8.0):  # ahead: the label above the footprint; just behind: below, clear of the ego
+        named = [NamedBox("c1", _box("car", x_m, 0.0))]
+        image = render_bev_image(np.zeros((10, 10)), ColorScale(0.0, 1.0), extent=grid, named=named)
+        rows, _ = np.nonzero(_named_pixels(image))
+        above = rows < (51.2 - x_m - 6.0) * px_per_m - 4  # beyond the outline's top / bottom stroke
+        below = rows > (51.2 - x_m + 6.0) * px_per_m + 4
+        away, towards = (above, below) if x_m > 0 else (below, above)
+        assert away.sum() >= 10 and not towards.any(), x_m
+
+
+def test_a_larger_bev_image_is_drawn_at_its_own_resolution() -> None:
+    grid = BevGrid(rows=10, cols=10)
+    car = _box("car", 25.6, -10.24)
+    small = render_bev_image(
+        np.zeros((10, 10)), ColorScale(0.0, 1.0), extent=grid, named=[NamedBox("c1", car)]
+    )
+    large = render_bev_image(
+        np.zeros((10, 10)),
+        ColorScale(0.0, 1.0),
+        extent=grid,
+        named=[NamedBox("c1", car)],
+        px=3 * BEV_IMAGE_PX,
+    )
+    assert large.shape == (3 * BEV_IMAGE_PX, 3 * BEV_IMAGE_PX, 3)
+    # Strokes and label in proportion: about 9 times the yellow of the small image ...
+    assert 6.0 < _named_pixels(large).sum() / _named_pixels(small).sum() < 13.0
+    # ... but drawn at its own resolution: a 3x upscale would be made of uniform 3x3 blocks, while the
+    # lines' and letters' edges cut through many of this one's.
+    blocks = large.reshape(BEV_IMAGE_PX, 3, BEV_IMAGE_PX, 3, 3)
+    uniform = np.all(blocks == blocks[:, :1, :, :1], axis=(1, 3, 4))
+    assert (~uniform).sum() > 500
+
+
+def test_every_report_map_marks_the_named_object(tmp_path: Path) -> None:
+    car = _box("car", 20.0, -5.0)
+    plain = _parse(build_report([_two_model_entry(tmp_path, boxes=(car,))]))
+    named = _parse(build_report([_two_model_entry(tmp_path, boxes=(car,), named=(NamedBox("c1", car),))]))
+    for parsed, expected in ((plain, False), (named, True)):
+        maps = [_decode(src) for src in parsed.img_srcs if src.startswith("data:image/png")]
+        assert len(maps) == 3  # both models' maps and their difference
+        assert [bool(_named_pixels(m[:BEV_IMAGE_PX]).any()) for m in maps] == [expected] * 3
 
 
 def test_each_entry_and_the_report_record_what_reproduces_them(tmp_path: Path) -> None:
@@ -283,6 +391,19 @@ def test_session_report_names_key_frame_checkpoints_and_map(backend) -> None:
     last = backend.num_layers - 1
     assert parsed.captions[0] == f"baseline · mean · whole answer · layers 0–{last}"
     assert len(parsed.captions) == 3
+
+
+def test_the_session_report_marks_the_object_its_question_names(backend) -> None:
+    session = backend.new_session()
+    session.open_scene(backend.scene_names()[0])
+    sample = session.view().sample
+    car = min(sample.boxes, key=lambda b: b.distance)  # the nearest car, which a camera sees
+    assert session.ask(object_question(0, box_tag(sample, car)), with_faithfulness=False).ok
+    view = session.heatmap(with_faithfulness=False)
+    assert view is not None and [(n.label, n.box.token) for n in view.named] == [("c1", car.token)]
+    parsed = _parse(session.export_report())
+    (bev,) = [_decode(src) for src in parsed.img_srcs if src.startswith("data:image/png")]
+    assert _named_pixels(bev[:BEV_IMAGE_PX]).sum() > 20
 
 
 def test_an_open_ended_answer_carries_its_match_score() -> None:
