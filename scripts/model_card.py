@@ -57,8 +57,16 @@ def _scene_count(dataroot: str | None, version: str) -> str:
 
 
 def _budget(config: dict) -> str:
-    stages = ("detect", "align", "distill", "plan")
-    return ", ".join(f"{s} {config[s]['loop']['epochs']:g} epoch(s)" for s in stages if s in config)
+    """Each stage's length as its config set it: ``loop.steps`` where given (it overrides epochs)."""
+    parts = []
+    for stage in ("detect", "align", "distill", "plan"):
+        if stage not in config:
+            continue
+        loop = config[stage]["loop"]
+        steps = loop.get("steps")
+        length = f"{steps} steps" if steps is not None else f"{loop['epochs']:g} epoch(s)"
+        parts.append(f"{stage} {length}")
+    return ", ".join(parts)
 
 
 def _additions(config: dict) -> list[str]:
@@ -76,13 +84,74 @@ def _additions(config: dict) -> list[str]:
             out.append(f"- {stage}: the answer loss averaged per QA, not per token")
         if section.get("balance_yes_no", False):
             out.append(f"- {stage}: as many Yes as No answers among each sample's yes/no QA")
-    z = config["model"]["encoder"]["grid"].get("z_range")
+    encoder = config["model"]["encoder"]
+    if config.get("detect", {}).get("depth_weight", 0.0) > 0 and encoder.get("depth_bins", 0) > 0:
+        weighted = encoder.get("depth_weighted_sca", False)
+        how = ", its expected depth weighting the cross-attention" if weighted else ""
+        out.append(
+            f"- per-pixel depth ({encoder['depth_bins']} bins) and class on the finest image features, "
+            f"supervised by the LiDAR points (weight {config['detect']['depth_weight']:g}){how}"
+        )
+    z = encoder["grid"].get("z_range")
     if z is not None and list(z) != [-5.0, 3.0]:
         out.append(
             f"- pillar heights z in [{z[0]:g}, {z[1]:g}] m of the ego frame (road at z = 0), where "
             "BEVFormer's [-5, 3] is a LiDAR-frame range"
         )
     return ["## Beside the paper's path", "", *out, ""] if out else []
+
+
+def _learning_curve(directory: Path) -> list[str]:
+    """The curve ``scripts/learning_curve.py`` wrote beside the weights (the distilled chain's), as a
+    table and its plot, so the next budget choice is read off the card."""
+    curve_file = directory / "learning_curve.json"
+    if not curve_file.is_file():
+        return []
+    curve = json.loads(curve_file.read_text(encoding="utf-8"))
+    rows = [
+        "## Learning curve (val split; training time of the whole chain)",
+        "",
+        "| run | step | training time | mAP | NDS | val yes/no accuracy |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for p in curve["points"]:
+        accuracy = (p.get("val") or {}).get("yes_no_accuracy")
+        rows.append(
+            f"| {Path(p['run']).name} | {p['step']} | {p['train_s'] / 60:.0f} min "
+            f"| {_figure(p['mAP'])} | {_figure(p['NDS'])} | {_figure(accuracy)} |"
+        )
+    png = directory / "learning_curve.png"
+    plot = [f"![learning curve]({png.name})", ""] if png.is_file() else []
+    return [*rows, "", *plot]
+
+
+def _stage_check(directory: Path) -> list[str]:
+    """The gate before align (``python -m model.eval.stage_check``) as the pipeline recorded it."""
+    check_file = directory / "stage_check.json"
+    if not check_file.is_file():
+        return []
+    check = json.loads(check_file.read_text(encoding="utf-8"))
+    rows = [
+        "## Stage check before align (does the detect stage's BEV see?)",
+        "",
+        f"{check['val_questions']} val existence questions on {check['val_frames']} key frames; the "
+        f"baselines fitted on {check['train_frames']} train key frames. Sees: **{check['sees']}**.",
+        "",
+        "| baseline | val accuracy | yes-recall | 95 % interval vs majority (points) | train accuracy |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, score in check["scores"].items():
+        ci = score.get("ci_vs_majority")
+        interval = "" if ci is None else f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
+        rows.append(
+            f"| {name} | {100 * score['accuracy']:.1f} % | {_figure(score.get('yes_recall'))} | {interval} "
+            f"| {100 * check['train_accuracy'].get(name, float('nan')):.1f} % |"
+        )
+    return [*rows, ""]
+
+
+def _figure(value: float | None) -> str:
+    return "" if value is None else f"{value:.3f}"
 
 
 def model_card(directory: Path) -> str:
@@ -124,6 +193,8 @@ def model_card(directory: Path) -> str:
         "",
         *_additions(config["config"]),
         *_distillation_delta(chain),
+        *_stage_check(directory),
+        *_learning_curve(directory),
         "## Validation figures (each stage's own validation, on the val split)",
         "",
         *_val_rows(chain),

@@ -32,7 +32,16 @@ def committed_reports() -> dict:
     return json.loads((RESULTS / "results.json").read_text(encoding="utf-8"))["existence"]["reports"]
 
 
-@pytest.mark.parametrize("name", ["baseline", "distilled", "image_tokens", "downsample_conv"])
+def committed_answer_models() -> list[str]:
+    """Every model whose answers the committed run wrote (the ablations only when their runs existed)."""
+    return sorted(name for name in committed_reports() if (RESULTS / f"answers_{name}.json").is_file())
+
+
+def test_the_committed_run_holds_the_shipped_models():
+    assert {"baseline", "distilled"} <= set(committed_answer_models())
+
+
+@pytest.mark.parametrize("name", committed_answer_models())
 def test_committed_answers_rescore_to_the_committed_existence_figures(name):
     records = committed_existence(name)
     report = existence_report(

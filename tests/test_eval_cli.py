@@ -28,7 +28,7 @@ from model.eval.qa_eval import (
     select_open_ended,
     stratified_sample,
 )
-from model.eval.results_json import numbers
+from model.eval.results_json import PIPELINE_FILE, numbers, pipeline_wall_s
 from model.eval.rows import downsampling_rows, ego3d_rows, existence_rows, table4_rows, vqa_rows
 from model.eval.run import EvalError, checkpoint_problem, write_results
 from model.eval.sections import (
@@ -321,6 +321,15 @@ def test_numbers_keep_finite_values_and_explain_nulls():
     assert out["a"] == 1.5 and out["d"] == 3 and out["b"] is None and out["c"] is None
     assert out["null_reasons"]["b"] == "no items" and out["null_reasons"]["c"]
     assert "null_reasons" not in numbers({"a": 0.0})
+
+
+def test_pipeline_wall_time_is_read_beside_the_distilled_weights(tmp_path):
+    assert pipeline_wall_s(tmp_path) is None  # no record: the headline's train_wall_s stays null
+    (tmp_path / "distilled").mkdir()
+    (tmp_path / "distilled" / PIPELINE_FILE).write_text("{broken")
+    assert pipeline_wall_s(tmp_path) is None
+    (tmp_path / "distilled" / PIPELINE_FILE).write_text(json.dumps({"wall_s": 6543.2, "sittings": 2}))
+    assert pipeline_wall_s(tmp_path) == 6543.2
 
 
 def test_checkpoint_problem_names_the_directory(tmp_path):

@@ -7,8 +7,10 @@ reader never has to guess whether a value was not run, undefined on this data, o
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from model.data.drivelm import iter_qa
@@ -230,7 +232,22 @@ def pointing_json(scores: PointingScores) -> dict:
     )
 
 
-def headline_json(s: Sections) -> dict:
+# Written by scripts/train_shipped.sh beside the distilled weights: the whole pipeline's wall time
+# (data generation, every stage, the stage check and the learning curve), summed over its sittings.
+PIPELINE_FILE = "pipeline.json"
+NO_PIPELINE_RECORD = f"the shipped checkpoints carry no {PIPELINE_FILE}: their pipeline did not record it"
+
+
+def pipeline_wall_s(checkpoints: Path) -> float | None:
+    """The shipped pipeline's wall seconds from ``checkpoints/distilled/pipeline.json``, or None."""
+    path = checkpoints / "distilled" / PIPELINE_FILE
+    try:
+        return float(json.loads(path.read_text(encoding="utf-8"))["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def headline_json(s: Sections, train_wall_s: float | None = None) -> dict:
     """The figures a reader looks at first (the goals of a model that sees), each null explained."""
     reports, correct = s.existence.reports, s.existence.correct
     frames = existence_frames(s)
@@ -279,10 +296,8 @@ def headline_json(s: Sections) -> dict:
             {n: x.median_opposite_correlation for n, x in pointing.items()},
             {n: NO_OPPOSITE_PAIRS for n in pointing},
         ),
-        "train_wall_s": None,
-        "null_reasons": {
-            "train_wall_s": "the shipped checkpoints' training did not record its pipeline wall time",
-        },
+        "train_wall_s": train_wall_s,
+        "null_reasons": {} if train_wall_s is not None else {"train_wall_s": NO_PIPELINE_RECORD},
         "notes": "existence in %, intervals of the paired difference in points, resampling key frames",
     }
 
@@ -293,7 +308,7 @@ def results_json(s: Sections, options: EvalOptions, meta: Mapping[str, Any]) -> 
     return {
         "meta": dict(meta),
         "settings": settings_json(options),
-        "headline": headline_json(s),
+        "headline": headline_json(s, pipeline_wall_s(options.checkpoints)),
         "not_run": {
             "qa": qa.missing,
             "detection": s.detection.missing,
