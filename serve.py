@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 import threading
@@ -20,6 +21,7 @@ from pathlib import Path
 # Must be set before torch loads its OpenMP runtime.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from app.cache import DEFAULT_BUDGETS, CacheBudgets  # noqa: E402
 from app.config import (  # noqa: E402
     DEFAULT_BASELINE,
     DEFAULT_DISTILLED,
@@ -90,6 +92,27 @@ def parse_args(argv: list[str] | None) -> ServeConfig:
         default=4.0,
         help="refuse a where-it-looked map whose memory estimate is larger (default 4)",
     )
+    parser.add_argument(
+        "--image-cache-mb",
+        type=float,
+        default=DEFAULT_BUDGETS.images_mb,
+        help="megabytes of display-size camera images kept in memory "
+        f"(default {DEFAULT_BUDGETS.images_mb:g}; 0 = no cache)",
+    )
+    parser.add_argument(
+        "--encoded-cache-mb",
+        type=float,
+        default=DEFAULT_BUDGETS.encoded_mb,
+        help="megabytes of encoded samples (BEV tokens and the prompt's KV cache, per model) kept in "
+        f"memory (default {DEFAULT_BUDGETS.encoded_mb:g}; 0 = no cache)",
+    )
+    parser.add_argument(
+        "--history-cache-mb",
+        type=float,
+        default=DEFAULT_BUDGETS.history_mb,
+        help="megabytes of history BEVs (a frame's BEV as the next frame's temporal input, per model) "
+        f"kept in memory (default {DEFAULT_BUDGETS.history_mb:g}; 0 = no cache)",
+    )
     args = parser.parse_args(argv)
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port {args.port}: must be between 0 and 65535")
@@ -97,6 +120,13 @@ def parse_args(argv: list[str] | None) -> ServeConfig:
         raise ConfigError("--max-new-tokens and --threads must be >= 1")
     if not (args.job_timeout > 0 and args.memory_cap_gb > 0):
         raise ConfigError("--job-timeout and --memory-cap-gb must be > 0")
+    for flag, value in (
+        ("--image-cache-mb", args.image_cache_mb),
+        ("--encoded-cache-mb", args.encoded_cache_mb),
+        ("--history-cache-mb", args.history_cache_mb),
+    ):
+        if not 0 <= value < math.inf:  # also refuses nan and inf, which float() accepts
+            raise ConfigError(f"{flag} {value:g}: must be a number of megabytes >= 0 (0: no cache)")
     return ServeConfig(
         dataroot=args.dataroot,
         version=args.version,
@@ -111,11 +141,16 @@ def parse_args(argv: list[str] | None) -> ServeConfig:
         packed=args.packed,
         job_timeout_s=args.job_timeout,
         memory_cap_gb=args.memory_cap_gb,
+        caches=CacheBudgets(
+            images_mb=args.image_cache_mb, encoded_mb=args.encoded_cache_mb, history_mb=args.history_cache_mb
+        ),
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # Each cache says once when it is full (its memory has stopped growing): a soak's end of warm-up.
+    logging.getLogger("app.cache").setLevel(logging.INFO)
     try:
         config = parse_args(argv)
         server, backend = start(config)
@@ -191,7 +226,7 @@ def start(config: ServeConfig):
             max_new_tokens=config.max_new_tokens,
             queue_size=config.queue_size,
             waiting_line=config.waiting_line,
-            cache_entries=config.cache_entries,
+            caches=config.caches,
             limits=QaLimits(
                 job_timeout_s=config.job_timeout_s, memory_cap_bytes=round(config.memory_cap_gb * 2**30)
             ),

@@ -13,6 +13,8 @@ import socket
 from dataclasses import dataclass
 from pathlib import Path
 
+from app.cache import DEFAULT_BUDGETS, CacheBudgets
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEMO_DATAROOT = REPO_ROOT / "data" / "demo"
 CHECKPOINTS = REPO_ROOT / "checkpoints"
@@ -46,7 +48,7 @@ class ServeConfig:
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
     max_new_tokens: int = 32
-    cache_entries: int = 8  # (model, sample) BEV-prefix entries kept in memory
+    caches: CacheBudgets = DEFAULT_BUDGETS  # megabytes of images, encoded samples and history BEVs kept
     queue_size: int = 4  # pending model jobs before questions wait in line
     waiting_line: int = 16  # questions that may wait for a queue slot, in arrival order, before "busy"
     threads: int = 2  # torch CPU threads

@@ -7,13 +7,12 @@ baseline) use ``DIVERGING`` with a scale symmetric about zero so that white mean
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from app.cache import MB, ByteLru
 from model.data.geometry import BevGrid
 from model.data.sample import CameraView
 
@@ -186,22 +185,18 @@ def ground_cell_lookup(
         grid,
         stride,
     )
-    with _LOOKUP_LOCK:
-        cached = _LOOKUP_CACHE.get(key)
-        if cached is not None:
-            _LOOKUP_CACHE.move_to_end(key)
-            return cached
+    cached = _LOOKUP_CACHE.get(key)
+    if cached is not None:
+        return cached
     lookup = _compute_ground_cell_lookup(camera, grid, width, height, stride)
-    with _LOOKUP_LOCK:
-        _LOOKUP_CACHE[key] = lookup
-        while len(_LOOKUP_CACHE) > _LOOKUP_CACHE_SIZE:
-            _LOOKUP_CACHE.popitem(last=False)
+    _LOOKUP_CACHE.put(key, lookup)
     return lookup
 
 
-_LOOKUP_CACHE: OrderedDict[tuple, np.ndarray] = OrderedDict()
-_LOOKUP_CACHE_SIZE = 64  # six cameras × a few grids and display sizes
-_LOOKUP_LOCK = threading.Lock()  # viser callbacks run on a thread pool
+# Sized, not counted: a display-size lookup is 230 kB, a full-size one (1600 x 900) 1.4 MB. 16 MB holds
+# about 70 display-size ones (six cameras × a few grids and calibrations). Thread-safe: viser callbacks
+# run on a thread pool.
+_LOOKUP_CACHE: ByteLru[tuple, np.ndarray] = ByteLru("ground-lookup", 16 * MB, lambda lookup: lookup.nbytes)
 
 
 def _compute_ground_cell_lookup(

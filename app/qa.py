@@ -11,9 +11,9 @@ its answer, and with four tabs asking they were refused busy, leaving the map wi
 the status line saying "busy" under an answered question.
 
 Per (model, sample) the worker keeps the encoded BEV tokens and the KV cache of the prompt prefix
-(:class:`EncodedSample`, LRU-bounded), so a follow-up question on the same key frame only runs the
-question and the answer. ``prefetch`` encodes samples ahead (the next key frame while the user reads)
-whenever no question is waiting; it never makes the queue busy.
+(:class:`EncodedSample`, in an LRU of at most ``CacheBudgets.encoded_mb``), so a follow-up question on
+the same key frame only runs the question and the answer. ``prefetch`` encodes samples ahead (the next
+key frame while the user reads) whenever no question is waiting; it never makes the queue busy.
 
 Faults inside a model call never take the worker down (:class:`QaLimits`): an exception fails that
 request only; output that is not a number (NaN logits) fails it with a message saying so; a request
@@ -29,16 +29,18 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 
 import torch
 
+from app.cache import DEFAULT_BUDGETS, ByteLru, CacheBudgets
 from app.models import ModelSet
 from model.assemble import LoadedBevLm
 from model.bev.history import KeyFrameBev
+from model.bev.inputs import CameraBatch
 from model.data.sample import Sample
 from model.lm.attribution import (
     AttributionMap,
@@ -146,15 +148,15 @@ class QaService:
         load_sample: Callable[[str], Sample],
         *,
         queue_size: int = 4,
-        cache_entries: int = 8,
+        caches: CacheBudgets = DEFAULT_BUDGETS,
         max_new_tokens: int = 32,
         prefetch_slots: int = 4,
         waiting_line: int = 0,
         max_wait_s: float = 900.0,
         limits: QaLimits | None = None,
     ) -> None:
-        if queue_size < 1 or cache_entries < 1 or max_new_tokens < 1:
-            raise ValueError("queue_size, cache_entries and max_new_tokens must be >= 1")
+        if queue_size < 1 or max_new_tokens < 1:
+            raise ValueError("queue_size and max_new_tokens must be >= 1")
         if waiting_line < 0 or max_wait_s <= 0:
             raise ValueError("waiting_line must be >= 0 and max_wait_s > 0")
         self.models = models
@@ -163,21 +165,22 @@ class QaService:
         self._waiting_line = waiting_line
         self._max_wait_s = max_wait_s
         self._line: deque[object] = deque()  # tickets of the questions waiting for a queue slot, oldest first
-        self._cache_entries = cache_entries
         self.max_new_tokens = max_new_tokens
         self._jobs: deque[_Job] = deque()
         self._prefetch: deque[tuple[str, str]] = deque(maxlen=prefetch_slots)  # (model, sample), newest last
-        self._encoded: OrderedDict[tuple[str, str], EncodedSample] = OrderedDict()
-        # Per model, the encoder's history rule with its own LRU of the frames' history-free BEVs
-        # (the next key frame's temporal input); used by the worker thread only.
+        # (model, sample token) -> its encoded sample
+        self._encoded: ByteLru[tuple[str, str], EncodedSample] = ByteLru(
+            "encoded-sample", caches.encoded_bytes, encoded_bytes
+        )
+        # Per model, the encoder's history rule; the frames' history-free BEVs (the next key frame's
+        # temporal input) of both models share one budget. Used by the worker thread, and by a given-up
+        # one still running beside it, which the cache's lock keeps safe.
+        history: ByteLru[tuple[str, str], torch.Tensor] = ByteLru(
+            "history-BEV", caches.history_bytes, tensor_bytes
+        )
         self._bev = {
-            name: KeyFrameBev(
-                vm.model.encode,
-                vm.model.encoder,
-                load_sample,
-                vm.image_hw,
-                vm.uses_history,
-                max_entries=2 * cache_entries,
+            name: _CachedHistoryBev(
+                name, history, vm.model.encode, vm.model.encoder, load_sample, vm.image_hw, vm.uses_history
             )
             for name, vm in models.models.items()
         }
@@ -288,8 +291,7 @@ class QaService:
             self._cond.notify_all()  # the worker and the waiting line share the condition
 
     def is_cached(self, model_name: str, sample_token: str) -> bool:
-        with self._cond:
-            return (model_name, sample_token) in self._encoded
+        return (model_name, sample_token) in self._encoded
 
     def close(self) -> None:
         with self._cond:
@@ -449,11 +451,9 @@ class QaService:
         self, model_name: str, sample_token: str, progress: Progress | None = None
     ) -> EncodedSample:
         key = (model_name, sample_token)
-        with self._cond:
-            hit = self._encoded.get(key)
-            if hit is not None:
-                self._encoded.move_to_end(key)
-                return hit
+        hit = self._encoded.get(key)
+        if hit is not None:
+            return hit
         _report(progress, f"{model_name}: encoding the six cameras into BEV…")
         t0 = time.perf_counter()
         vm = self.model(model_name)
@@ -467,10 +467,7 @@ class QaService:
         encoded = EncodedSample(
             bev_tokens=bev_tokens, cell_weights=weights, prefix=prefix, encode_s=time.perf_counter() - t0
         )
-        with self._cond:
-            self._encoded[key] = encoded
-            while len(self._encoded) > self._cache_entries:
-                self._encoded.popitem(last=False)
+        self._encoded.put(key, encoded)
         return encoded
 
     def _answer(
@@ -534,6 +531,46 @@ class QaService:
             raise ValueError("the answer has no tokens to score")
         _report(progress, f"{qa.model_name}: checking faithfulness…")
         return faithfulness(vm.model, encoded.bev_tokens, qa.question, ids, bev_map)
+
+
+class _CachedHistoryBev(KeyFrameBev):
+    """:class:`KeyFrameBev` whose history-free BEVs live in a byte-bounded cache shared by the models
+    (keyed by model and sample token) instead of its own LRU, which counts entries."""
+
+    def __init__(
+        self,
+        model_name: str,
+        cache: ByteLru[tuple[str, str], torch.Tensor],
+        encode: Callable[..., torch.Tensor],
+        encoder: torch.nn.Module,
+        load_sample: Callable[[str], Sample],
+        image_hw: tuple[int, int],
+        history: bool,
+    ) -> None:
+        # Its own LRU keeps nothing (max_entries=0): ``cache`` holds the BEVs.
+        super().__init__(encode, encoder, load_sample, image_hw, history, max_entries=0)
+        self._model_name = model_name
+        self._cache = cache
+
+    def own(self, sample: Sample, batch: CameraBatch | None = None) -> torch.Tensor:
+        key = (self._model_name, sample.token)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        bev = super().own(sample, batch)
+        self._cache.put(key, bev)
+        return bev
+
+
+def tensor_bytes(tensor: torch.Tensor) -> int:
+    return tensor.element_size() * tensor.nelement()
+
+
+def encoded_bytes(encoded: EncodedSample) -> int:
+    """Bytes of the tensors one cached :class:`EncodedSample` holds: its BEV tokens, cell weights and
+    the prompt's keys and values at every layer (the bulk: about 6 MB for SmolLM2)."""
+    kv = sum(tensor_bytes(k) + tensor_bytes(v) for k, v in encoded.prefix.layers)
+    return tensor_bytes(encoded.bev_tokens) + tensor_bytes(encoded.cell_weights) + kv
 
 
 def _refuse_non_finite(_module: torch.nn.Module, _inputs: tuple, logits: torch.Tensor) -> None:

@@ -21,7 +21,7 @@ import tempfile
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from pycocoevalcap.rouge.rouge import Rouge
 
+from app.cache import DEFAULT_BUDGETS, ByteLru, CacheBudgets
 from app.chat import Conversation, ModelReply, QuestionError, Turn, clean_question, safe_text
 from app.config import DatasetPaths
 from app.heatmap import DIVERGING, TURBO, Colormap, ColorScale, difference_map, shared_scale, symmetric_scale
@@ -77,7 +78,9 @@ from model.lm.attribution import AttributionMap, MapMethod
 log = logging.getLogger(__name__)
 
 DISPLAY_WIDTH = 640  # camera images are shown (and cached) at this width; the mosaic is 3 wide
-MAX_EDITED_FRAMES = 8  # counterfactual key frames kept (their JPEGs live in a temporary folder)
+# Counterfactual key frames kept. Counted, not sized: each is a Sample naming JPEGs in a temporary
+# folder (deleted with it), a few kB in memory; its decoded images go to the byte-bounded image cache.
+MAX_EDITED_FRAMES = 8
 MAX_LIVE_TURNS = 8  # turns whose full attention tensors are kept for token / layer / method changes
 ANSWER_TIMEOUT_S = 900.0  # a generous bound: a first SmolLM2 question on a busy CPU takes seconds
 
@@ -296,9 +299,8 @@ class Backend:
         models: ModelSet,
         *,
         queue_size: int = 4,
-        cache_entries: int = 8,
+        caches: CacheBudgets = DEFAULT_BUDGETS,
         max_new_tokens: int = 32,
-        image_cache_samples: int = 48,
         waiting_line: int = 16,
         limits: QaLimits | None = None,
         replay_config: ClosedLoopConfig = VIEWER_CONFIG,
@@ -326,14 +328,15 @@ class Backend:
             models,
             self.sample,
             queue_size=queue_size,
-            cache_entries=cache_entries,
+            caches=caches,
             max_new_tokens=max_new_tokens,
             waiting_line=waiting_line,
             max_wait_s=ANSWER_TIMEOUT_S,
             limits=limits,
         )
-        self._images: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
-        self._image_cache_samples = image_cache_samples
+        self._images: ByteLru[str, dict[str, np.ndarray]] = ByteLru(
+            "image", caches.images_bytes, image_bytes
+        )  # sample token -> its display-size images
         self.replay = ScenarioReplayer(models, replay_config)  # one scenario run at a time per server
 
     @classmethod
@@ -403,11 +406,9 @@ class Backend:
 
     def display_images(self, sample: Sample) -> dict[str, np.ndarray]:
         """The six camera images at DISPLAY_WIDTH, cached (treat as read-only)."""
-        with self._lock:
-            hit = self._images.get(sample.token)
-            if hit is not None:
-                self._images.move_to_end(sample.token)
-                return hit
+        hit = self._images.get(sample.token)
+        if hit is not None:
+            return hit
         images = {}
         for camera in sample.camera_list():
             image = camera.load_image()
@@ -416,10 +417,7 @@ class Backend:
                 size = (DISPLAY_WIDTH, max(1, round(h * DISPLAY_WIDTH / w)))
                 image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
             images[camera.name] = image
-        with self._lock:
-            self._images[sample.token] = images
-            while len(self._images) > self._image_cache_samples:
-                self._images.popitem(last=False)
+        self._images.put(sample.token, images)
         return images
 
     def new_session(self) -> Session:
@@ -1201,3 +1199,8 @@ def _shown(value: object, limit: int = 80) -> str:
 def _describe(error: BaseException) -> str:
     text = str(error).strip() or type(error).__name__
     return text.splitlines()[0][:300]
+
+
+def image_bytes(images: Mapping[str, np.ndarray]) -> int:
+    """Bytes of one sample's cached camera images."""
+    return sum(image.nbytes for image in images.values())

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from app.cache import DEFAULT_BUDGETS, CacheBudgets
 from app.chat import MAP_EXPLAINS, faithfulness_words
 from app.config import DatasetPaths, resolve_dataset
 from app.models import BASELINE, DISTILLED, ModelLoadError, load_models
@@ -142,6 +143,7 @@ def make_backend(
     checkpoints: dict | None = None,
     waiting_line: int = 16,
     limits: QaLimits | None = None,
+    caches: CacheBudgets = DEFAULT_BUDGETS,
 ) -> Backend:
     llm = llm if llm is not None else load_llm(TinySpec())
     root = split.paths.dataroot
@@ -152,7 +154,13 @@ def make_backend(
             checkpoints[name] = directory if directory.exists() else write_tiny_checkpoint(directory, seed)
     models = load_models(llm, checkpoints)
     return Backend.open(
-        split.paths, models, queue_size=queue_size, max_new_tokens=6, waiting_line=waiting_line, limits=limits
+        split.paths,
+        models,
+        queue_size=queue_size,
+        max_new_tokens=6,
+        waiting_line=waiting_line,
+        limits=limits,
+        caches=caches,
     )
 
 
