@@ -125,6 +125,17 @@ def _learning_curve(directory: Path) -> list[str]:
     return [*rows, "", *plot]
 
 
+def _pipeline_wall(directory: Path) -> list[str]:
+    """The whole pipeline's wall time as ``scripts/train_shipped.sh`` recorded it (data generation, the
+    stages, the stage check and the learning curve), beside the stages' own sum below."""
+    record = directory / "pipeline.json"
+    if not record.is_file():
+        return []
+    wall_min = json.loads(record.read_text(encoding="utf-8"))["wall_s"] / 60
+    text = f"`bash scripts/train_shipped.sh`, data generation to learning curve: {wall_min:.0f} min"
+    return [text, ""]
+
+
 def _stage_check(directory: Path) -> list[str]:
     """The gate before align (``python -m model.eval.stage_check``) as the pipeline recorded it."""
     check_file = directory / "stage_check.json"
@@ -182,6 +193,7 @@ def model_card(directory: Path) -> str:
         "",
         f"## Data and time (total wall {total_min:.0f} min)",
         "",
+        *_pipeline_wall(directory),
         f"Train: `{prov['data']}` ({prov['version']}, QA `{prov['drivelm']}`); "
         f"validation: `{prov.get('val_data')}`.",
         "",

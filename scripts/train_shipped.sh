@@ -4,17 +4,31 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-TRAIN_SCENES=${TRAIN_SCENES:-3}
+TRAIN_SCENES=${TRAIN_SCENES:-12}
 CONFIG=${CONFIG:-checkpoints/train_config.json}
 export OMP_WAIT_POLICY=PASSIVE
+# The pipeline's wall time, summed over its sittings (a rerun after a kill continues the sum), goes to
+# checkpoints/distilled/pipeline.json at the end. It is tallied after each step, so a kill loses at
+# most the step it interrupted.
+mkdir -p runs
+WALL=runs/pipeline_wall_s
+[ -f $WALL ] || echo 0 > $WALL
+SINCE=$(date +%s)
+tally() {
+  local now; now=$(date +%s)
+  echo $(( $(cat $WALL) + now - SINCE )) > $WALL.tmp && mv $WALL.tmp $WALL
+  SINCE=$now
+}
 [ -d data/train/v1.0-train ] || $PY -m model.data.world --out data/train --split train --scenes "$TRAIN_SCENES"
 [ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val --scenes 1
+tally
 D="--data data/train --val data/val --config $CONFIG"
 stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished artifact
   local name=$1 out=$2; shift 2
   if [ -f "$out/model.safetensors" ] && [ ! -d "$out/train_state" ]; then echo "$name: $out done"; return; fi
   resume=""; [ -d "$out" ] && resume="--resume"
   $PY -m model.train "$name" $D --out "$out" $resume "$@"
+  tally
 }
 stage detect runs/detect
 # The gate before align: the BEV must already hold what the existence questions ask (the probe or the
@@ -30,6 +44,7 @@ if [ ! -f runs/detect/stage_check.json ]; then
     exit 1
   fi
   mv runs/detect/stage_check.tmp runs/detect/stage_check.json
+  tally
 fi
 stage align runs/align --init runs/detect
 stage distill runs/distill --init runs/align
@@ -43,3 +58,11 @@ if [ -x .venv-devkit/bin/python ]; then
 else
   echo "learning curve skipped: run scripts/setup_devkit.sh, then scripts/learning_curve.py" >&2
 fi
+tally
+$PY - "$(cat $WALL)" <<'PY'
+import json, sys
+from pathlib import Path
+Path("checkpoints/distilled/pipeline.json").write_text(json.dumps({"wall_s": float(sys.argv[1])}) + "\n")
+PY
+cp runs/detect/stage_check.json checkpoints/distilled/stage_check.json
+$PY scripts/model_card.py checkpoints/baseline checkpoints/distilled

@@ -26,7 +26,7 @@ from model.data.sample import DataError
 from model.eval.options import Caps, EvalOptions
 from model.eval.run import EvalError, Progress, default_data_cache, ensure_split, quick_data, run_evaluation
 
-TRAIN_SCENES = 3  # scripts/train_shipped.sh's default
+TRAIN_SCENES = 12  # scripts/train_shipped.sh's default
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
