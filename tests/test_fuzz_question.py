@@ -237,7 +237,8 @@ def test_escaped_markdown_renders_as_the_text_itself(text):
     assert rendered.tags in (["p", "strong"],), (text, rendered.tags)
     assert not rendered.attrs and not rendered.comments
     shown = " ".join(rendered.text.replace(WORD_JOINER, "").split())
-    assert shown == " ".join(f"Q: {visible_keep_spaces(text)}".split())
+    # Word joiners are invisible either way (the escaping adds them, the text may hold them).
+    assert shown == " ".join(f"Q: {visible_keep_spaces(text)}".replace(WORD_JOINER, "").split())
     for node in rendered.texts:
         assert not AUTOLINK_LITERAL.search(node), node
 

@@ -228,8 +228,7 @@ def test_bev_checkpoint_configs_still_load_as_bev(llm, tmp_path) -> None:
     assert vm.config.tokens is TokenSource.BEV and vm.has_bev_tokens and vm.model.downsampler is not None
     assert vm.model.num_bev_tokens == 16
     check_viewable(models)
-    # The shipped checkpoints' configs resolve to BEV tokens as before.
+    # The shipped checkpoints' configs resolve to BEV tokens (written with or without the key).
     shipped = json.loads((REPO / "checkpoints" / "baseline" / "config.json").read_text())["config"]
-    assert "tokens" not in shipped["model"]
     assert apply_overrides(ModelConfig(), shipped["model"], "x").tokens is TokenSource.BEV
     assert load_config(None, tiny_preset()).model.tokens is TokenSource.BEV
