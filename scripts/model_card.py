@@ -101,13 +101,18 @@ def _additions(config: dict) -> list[str]:
     return ["## Beside the paper's path", "", *out, ""] if out else []
 
 
+def _record(directory: Path, name: str) -> dict | None:
+    """A JSON record the pipeline wrote beside the weights, or None where this run wrote none."""
+    path = directory / name
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+
 def _learning_curve(directory: Path) -> list[str]:
     """The curve ``scripts/learning_curve.py`` wrote beside the weights (the distilled chain's), as a
     table and its plot, so the next budget choice is read off the card."""
-    curve_file = directory / "learning_curve.json"
-    if not curve_file.is_file():
+    curve = _record(directory, "learning_curve.json")
+    if curve is None:
         return []
-    curve = json.loads(curve_file.read_text(encoding="utf-8"))
     rows = [
         "## Learning curve (val split; training time of the whole chain)",
         "",
@@ -128,20 +133,19 @@ def _learning_curve(directory: Path) -> list[str]:
 def _pipeline_wall(directory: Path) -> list[str]:
     """The whole pipeline's wall time as ``scripts/train_shipped.sh`` recorded it (data generation, the
     stages, the stage check and the learning curve), beside the stages' own sum below."""
-    record = directory / "pipeline.json"
-    if not record.is_file():
+    record = _record(directory, "pipeline.json")
+    if record is None:
         return []
-    wall_min = json.loads(record.read_text(encoding="utf-8"))["wall_s"] / 60
+    wall_min = record["wall_s"] / 60
     text = f"`bash scripts/train_shipped.sh`, data generation to learning curve: {wall_min:.0f} min"
     return [text, ""]
 
 
 def _stage_check(directory: Path) -> list[str]:
     """The gate before align (``python -m model.eval.stage_check``) as the pipeline recorded it."""
-    check_file = directory / "stage_check.json"
-    if not check_file.is_file():
+    check = _record(directory, "stage_check.json")
+    if check is None:
         return []
-    check = json.loads(check_file.read_text(encoding="utf-8"))
     rows = [
         "## Stage check before align (does the detect stage's BEV see?)",
         "",
