@@ -131,6 +131,8 @@ def test_quick_scores_detection_with_the_devkit(quick):
         for scores in pointing["models"][name].values():
             assert scores["yes_questions"] >= 0 and "opposite_pairs" in scores
         assert pointing["default_method"] in pointing["models"][name]
+        # The knock-outs score the default method's maps only: the one the headline and the viewer read.
+        assert set(pointing["faithful_share"][name]) - {"null_reasons"} == {pointing["default_method"]}
     assert "### Where the answers looked (pointing game)" in (out / "tables.md").read_text()
     lo, hi = headline["existence_ci_vs_majority"]["distilled"]
     assert lo <= headline["existence_avg"]["distilled"] - headline["existence_avg"]["majority"] <= hi

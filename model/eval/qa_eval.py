@@ -331,12 +331,21 @@ def parsed_answers(texts: Sequence[str]) -> list[bool | None]:
     return [parse_yes_no(t) for t in texts]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare by identity
 class AnswerMaps:
-    """Per map method, each query's map on the BEV grid and the faithfulness of its token-grid map."""
+    """Per map method, each query's map on the BEV grid and on the token grid, and the greedy answer
+    the maps explain (what a later knock-out scores)."""
 
     maps: dict[MapMethod, dict[Query, np.ndarray]]  # (rows, cols) on the model's BEV grid
-    faithfulness: dict[MapMethod, dict[Query, float]]  # ``attribution.faithfulness`` score
+    token_maps: dict[MapMethod, dict[Query, Tensor]]  # (h, w) on the LLM's token grid
+    answer_ids: dict[Query, tuple[int, ...]]  # empty: an empty answer, which has no map
+
+
+def _by_sample(queries: Sequence[Query]) -> dict[str, list[Query]]:
+    by_sample: dict[str, list[Query]] = {}
+    for query in dict.fromkeys(queries):
+        by_sample.setdefault(query.sample_token, []).append(query)
+    return by_sample
 
 
 @torch.no_grad()  # relevancy turns gradients back on for its own pass
@@ -347,19 +356,16 @@ def answer_maps(
     methods: Sequence[MapMethod] = tuple(MapMethod),
 ) -> AnswerMaps:
     """Each method's map of each query's greedy answer (``attribution.answer_map`` at its defaults),
-    carried back from the token grid to the BEV grid (``TokenDownsampler.carry_back``), and the
-    knock-out faithfulness of the token-grid map (the cells the LLM read).
+    carried back from the token grid to the BEV grid (``TokenDownsampler.carry_back``).
 
     A pass of its own, after ``answer_queries``: capturing attention must not touch the scored answers."""
     if vm.model.downsampler is None:
         raise ValueError(f"{vm.name} reads image tokens: its maps are not on the BEV grid")
-    by_sample: dict[str, list[Query]] = {}
-    for query in dict.fromkeys(queries):
-        by_sample.setdefault(query.sample_token, []).append(query)
     maps: dict[MapMethod, dict[Query, np.ndarray]] = {m: {} for m in methods}
-    faithful: dict[MapMethod, dict[Query, float]] = {m: {} for m in methods}
+    token_maps: dict[MapMethod, dict[Query, Tensor]] = {m: {} for m in methods}
+    answer_ids: dict[Query, tuple[int, ...]] = {}
     empty = np.zeros((vm.bev_grid.rows, vm.bev_grid.cols), dtype=np.float32)
-    for token, asked in by_sample.items():
+    for token, asked in _by_sample(queries).items():
         bev = store.bev(vm, token)
         bev_tokens = vm.model.tokens(bev)
         weights = vm.model.downsampler.cell_weights(bev)  # (rows, cols)
@@ -368,16 +374,35 @@ def answer_maps(
             reply = vm.model.answer(
                 prefix, query.question, max_new_tokens=query.max_new_tokens, capture_attention=True
             )
+            answer_ids[query] = tuple(reply.token_ids)
             for method in methods:
                 if not reply.token_ids:  # an empty answer has no map: an all-zero one scores as a miss
-                    maps[method][query], faithful[method][query] = empty, math.nan
+                    maps[method][query] = empty
                     continue
                 token_map = answer_map(method, vm.model, bev_tokens, query.question, reply).whole
+                token_maps[method][query] = token_map
                 maps[method][query] = vm.model.downsampler.carry_back(token_map, weights).numpy()
-                faithful[method][query] = faithfulness(
-                    vm.model, bev_tokens, query.question, reply.token_ids, token_map
-                ).score
-    return AnswerMaps(maps, faithful)
+    return AnswerMaps(maps, token_maps, answer_ids)
+
+
+@torch.no_grad()
+def map_faithfulness(
+    vm: LoadedBevLm, store: BevStore, found: AnswerMaps, method: MapMethod, queries: Sequence[Query]
+) -> dict[Query, float]:
+    """The knock-out faithfulness (``attribution.faithfulness``) of ``method``'s token-grid map of each
+    query's answer; NaN for an empty answer. Six teacher-forced forwards a query, which is why the
+    evaluation scores only the default method's maps of the correct answers (what the headline reads)."""
+    scores: dict[Query, float] = {}
+    for token, asked in _by_sample(queries).items():
+        bev_tokens = vm.model.tokens(store.bev(vm, token))
+        for query in asked:
+            ids = found.answer_ids[query]
+            scores[query] = (
+                faithfulness(vm.model, bev_tokens, query.question, ids, found.token_maps[method][query]).score
+                if ids
+                else math.nan
+            )
+    return scores
 
 
 # ---------------------------------------------------------------------------------------------

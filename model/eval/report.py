@@ -192,7 +192,8 @@ def pointing_table(s: Sections) -> str:
         "(near 1: the map is a position prior, not the question's). Faithful: the share of the "
         "correctly answered existence questions whose token-grid map has a knock-out faithfulness "
         "score above 0 (its top 10 % of tokens, replaced by their mean, cost log p(answer) more than "
-        "random tokens do).",
+        "random tokens do); scored for the default map only (six forwards a question), so the other "
+        "methods show —.",
     ]
     return (
         "### Where the answers looked (pointing game)\n\n"

@@ -45,7 +45,7 @@ from model.config import ModelConfig
 from model.data.atomic import staging_dir, swap_dir
 from model.data.drivelm import DriveLMFile, iter_qa, load_drivelm, save_drivelm
 from model.data.ego3d import Ego3DItem, load_ego3d
-from model.data.geometry import ViewSectors
+from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import TrainSplit, spread
 from model.data.world.generate import default_config, generate_split, split_exists
 from model.data.world.questions import frame_objects, view_sectors
@@ -61,7 +61,12 @@ from model.eval.detection import (
     write_submission,
 )
 from model.eval.ego3d_eval import ego3d_scores
-from model.eval.existence import ExistenceSet, collect_existence_questions, matching_objects
+from model.eval.existence import (
+    ExistenceQuestion,
+    ExistenceSet,
+    collect_existence_questions,
+    matching_objects,
+)
 from model.eval.language import (
     DriveLMPrediction,
     DriveLMScores,
@@ -77,6 +82,7 @@ from model.eval.options import FULL_QA_MODELS, HEADLINE_MODELS, PLAN_MODELS, QA_
 from model.eval.pointing import MappedQuestion, PointingScores, best_method, pointing_scores
 from model.eval.qa_eval import (
     AnswerBook,
+    AnswerMaps,
     Baseline,
     BaselineFit,
     BevStore,
@@ -88,6 +94,7 @@ from model.eval.qa_eval import (
     ego3d_queries,
     existence_queries,
     fit_baselines,
+    map_faithfulness,
     open_queries,
     parsed_answers,
     predict_baselines,
@@ -286,7 +293,8 @@ def run_qa(
     books: dict[str, AnswerBook] = {}
     facts: dict[str, ModelFacts] = {}
     detections: dict[str, dict[str, list[dict]]] = {}
-    maps: dict[str, ExistenceMaps] = {}
+    found: dict[str, AnswerMaps] = {}
+    kept: dict[str, LoadedBevLm] = {}
     baselines: dict[Baseline, list[bool]] = {}
     fit = None
     for name in QA_MODELS:
@@ -328,13 +336,10 @@ def run_qa(
         )
         if name in HEADLINE_MODELS and model.has_bev_tokens:
             start = time.perf_counter()
-            existence = existence_queries(selection.existence, caps.yes_no_tokens)
-            found = answer_maps(model, store, existence)
-            maps[name] = ExistenceMaps(
-                model.bev_grid,
-                {m: [by_query[q] for q in existence] for m, by_query in found.maps.items()},
-                {m: [by_query[q] for q in existence] for m, by_query in found.faithfulness.items()},
+            found[name] = answer_maps(
+                model, store, existence_queries(selection.existence, caps.yes_no_tokens)
             )
+            kept[name] = model  # its knock-outs wait for the default method, which all the maps decide
             progress.timed(f"existence maps {name}", time.perf_counter() - start)
         if name in HEADLINE_MODELS and model.detection is not None and model.has_bev_tokens:
             start = time.perf_counter()
@@ -345,19 +350,85 @@ def run_qa(
         del model
     if "baseline" in missing:
         missing.setdefault("baselines", missing["baseline"])
+    maps = existence_maps(selection.existence, caps, data, store, found, kept, books, progress)
     return QaResult(selection, books, facts, baselines, fit, missing, llm.name, detections, maps)
 
 
-def pointing_section(qa: QaResult, existence: ExistenceSection, data: EvalData) -> PointingSection:
-    """The pointing game and the map statistics of each headline model on the selected existence
-    questions (``model.eval.pointing``), against the annotations each question's truth comes from;
-    and the share of its correct answers whose map is faithful."""
-    questions = qa.selection.existence
+def existence_maps(
+    questions: Sequence[ExistenceQuestion],
+    caps: Caps,
+    data: EvalData,
+    store: BevStore,
+    found: Mapping[str, AnswerMaps],
+    models: Mapping[str, LoadedBevLm],
+    books: Mapping[str, AnswerBook],
+    progress: Progress,
+) -> dict[str, ExistenceMaps]:
+    """The headline models' maps of the existence answers, in question order, with the knock-out
+    faithfulness of the default method's maps of each model's correct answers.
+
+    Only those: the headline and the viewer read the default method, and the faithful share counts
+    correct answers. The knock-out is six teacher-forced forwards a question, so scoring all four
+    methods on every question was about an hour a model on this 2-core machine."""
+    queries = existence_queries(questions, caps.yes_no_tokens)
+    listed = {n: {m: [by[q] for q in queries] for m, by in f.maps.items()} for n, f in found.items()}
+    default = best_method(
+        {n: pointing_by_method(questions, models[n].bev_grid, by, data) for n, by in listed.items()}
+    )
+    out: dict[str, ExistenceMaps] = {}
+    for name, f in found.items():
+        start = time.perf_counter()
+        parsed = parsed_answers(books[name].answers(queries))
+        correct = [q for q, p, e in zip(queries, parsed, questions, strict=True) if p == e.answer]
+        scored = map_faithfulness(models[name], store, f, default, correct)
+        out[name] = ExistenceMaps(
+            models[name].bev_grid, listed[name], {default: [scored.get(q, math.nan) for q in queries]}
+        )
+        progress.timed(
+            f"faithfulness {name} ({default.value} maps of {len(scored)} correct answers)",
+            time.perf_counter() - start,
+        )
+    return out
+
+
+def pointing_by_method(
+    questions: Sequence[ExistenceQuestion],
+    grid: BevGrid,
+    maps: Mapping[MapMethod, Sequence[np.ndarray]],
+    data: EvalData,
+) -> dict[MapMethod, PointingScores]:
+    """Each method's pointing scores (``model.eval.pointing``) of one model's maps of ``questions``,
+    against the annotations each question's truth comes from."""
     frames: dict[str, tuple[list, ViewSectors]] = {}
     for token in {q.sample_token for q in questions}:
         sample = data.val.sample(token)
         sectors = view_sectors(sample)
         frames[token] = (frame_objects(sample, sectors, {}), sectors)
+    # Each question's sector cells and matching objects, once for all methods' maps.
+    asked = []
+    for q in questions:
+        objects, sectors = frames[q.sample_token]
+        targets = [o.xy for o in matching_objects(q.query, objects)]
+        asked.append(
+            (sectors.sector_mask(grid, q.query.view), np.array(targets, dtype=np.float64).reshape(-1, 2))
+        )
+    return {
+        method: pointing_scores(
+            [
+                MappedQuestion(q.sample_token, q.query.cls, q.query.view, q.answer, heat, sector, targets)
+                for q, heat, (sector, targets) in zip(questions, heats, asked, strict=True)
+            ],
+            grid,
+        )
+        for method, heats in maps.items()
+    }
+
+
+def pointing_section(qa: QaResult, existence: ExistenceSection, data: EvalData) -> PointingSection:
+    """The pointing game and the map statistics of each headline model on the selected existence
+    questions (``pointing_by_method``), and the share of its correct answers whose map is faithful
+    (scored for the default method: ``existence_maps``)."""
+    questions = qa.selection.existence
     scores: dict[str, dict[MapMethod, PointingScores]] = {}
     faithful: dict[str, dict[MapMethod, float]] = {}
     missing = {}
@@ -367,29 +438,10 @@ def pointing_section(qa: QaResult, existence: ExistenceSection, data: EvalData) 
             continue
         found = qa.existence_maps[name]
         correct = existence.correct.get(name, [False] * len(questions))
-        # Each question's sector cells and matching objects, once for all four methods' maps.
-        asked = []
-        for q in questions:
-            objects, sectors = frames[q.sample_token]
-            targets = [o.xy for o in matching_objects(q.query, objects)]
-            asked.append(
-                (
-                    sectors.sector_mask(found.grid, q.query.view),
-                    np.array(targets, dtype=np.float64).reshape(-1, 2),
-                )
-            )
-        scores[name], faithful[name] = {}, {}
-        for method, heats in found.maps.items():
-            mapped = [
-                MappedQuestion(q.sample_token, q.query.cls, q.query.view, q.answer, heat, sector, targets)
-                for q, heat, (sector, targets) in zip(questions, heats, asked, strict=True)
-            ]
-            scores[name][method] = pointing_scores(mapped, found.grid)
-            kept = [
-                f
-                for f, ok in zip(found.faithfulness[method], correct, strict=True)
-                if ok and math.isfinite(f)
-            ]
+        scores[name] = pointing_by_method(questions, found.grid, found.maps, data)
+        faithful[name] = {}
+        for method, scored in found.faithfulness.items():
+            kept = [f for f, ok in zip(scored, correct, strict=True) if ok and math.isfinite(f)]
             faithful[name][method] = sum(f > 0 for f in kept) / len(kept) if kept else math.nan
     return PointingSection(scores, missing, best_method(scores), faithful)
 
