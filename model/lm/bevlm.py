@@ -113,6 +113,14 @@ def _bevlm_attention(module, query, key, value, attention_mask, dropout=0.0, sca
     if capture is not None:
         last = _attention_weights(module, query[:, :, -1:], key, attention_mask, scale)  # (B, heads, 1, K)
         capture.rows[module.layer_idx] = last[:, :, 0, capture.keys]
+        if query.shape[2] == 1:
+            # A decoding step's one query: the captured row is its whole softmax, so the output is that
+            # row times the values; a second pass over the keys (sdpa) would recompute the same row.
+            B, H, _, K = last.shape
+            kv_heads = value.shape[1]
+            grouped = last.reshape(B, kv_heads, H // kv_heads, K).to(value.dtype)  # query heads by key head
+            out = (grouped @ value).reshape(B, H, 1, value.shape[-1])  # (B, heads, 1, d)
+            return out.transpose(1, 2).contiguous(), None
     return sdpa_attention_forward(
         module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, **kwargs
     )
