@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import torch
 
 from app.cache import DEFAULT_BUDGETS, ByteLru, CacheBudgets
+from app.heap import release_free_heap
 from app.models import ModelSet
 from model.assemble import LoadedBevLm
 from model.bev.history import KeyFrameBev
@@ -423,6 +424,10 @@ class QaService:
                     future.set_result(result)
                 else:
                     future.set_exception(error)
+            with self._cond:
+                idle = not self._jobs and not self._prefetch
+            if idle:  # between answers, not inside one: give back what the call freed
+                release_free_heap()
 
     def _watch(self) -> None:
         """Fail a job that runs past the timeout and hand the queue to a fresh worker thread."""
