@@ -41,7 +41,6 @@ from app.heap import release_free_heap
 from app.models import ModelSet
 from model.assemble import LoadedBevLm
 from model.bev.history import KeyFrameBev
-from model.bev.inputs import CameraBatch
 from model.data.sample import Sample
 from model.lm.attribution import (
     AttributionMap,
@@ -176,12 +175,17 @@ class QaService:
         # Per model, the encoder's history rule; the frames' history-free BEVs (the next key frame's
         # temporal input) of both models share one budget. Used by the worker thread, and by a given-up
         # one still running beside it, which the cache's lock keeps safe.
-        history: ByteLru[tuple[str, str], torch.Tensor] = ByteLru(
+        self._history: ByteLru[tuple[str, str], torch.Tensor] = ByteLru(
             "history-BEV", caches.history_bytes, tensor_bytes
         )
         self._bev = {
-            name: _CachedHistoryBev(
-                name, history, vm.model.encode, vm.model.encoder, load_sample, vm.image_hw, vm.uses_history
+            name: KeyFrameBev(
+                vm.model.encode,
+                vm.model.encoder,
+                load_sample,
+                vm.image_hw,
+                vm.uses_history,
+                cache=_ModelBevs(self._history, name),
             )
             for name, vm in models.models.items()
         }
@@ -538,33 +542,18 @@ class QaService:
         return faithfulness(vm.model, encoded.bev_tokens, qa.question, ids, bev_map)
 
 
-class _CachedHistoryBev(KeyFrameBev):
-    """:class:`KeyFrameBev` whose history-free BEVs live in a byte-bounded cache shared by the models
-    (keyed by model and sample token) instead of its own LRU, which counts entries."""
+class _ModelBevs:
+    """One model's view of the history BEVs the models share in one byte-bounded cache, keyed by
+    (model, sample token): the :class:`~model.bev.history.BevCache` its :class:`KeyFrameBev` keeps."""
 
-    def __init__(
-        self,
-        model_name: str,
-        cache: ByteLru[tuple[str, str], torch.Tensor],
-        encode: Callable[..., torch.Tensor],
-        encoder: torch.nn.Module,
-        load_sample: Callable[[str], Sample],
-        image_hw: tuple[int, int],
-        history: bool,
-    ) -> None:
-        # Its own LRU keeps nothing (max_entries=0): ``cache`` holds the BEVs.
-        super().__init__(encode, encoder, load_sample, image_hw, history, max_entries=0)
-        self._model_name = model_name
-        self._cache = cache
+    def __init__(self, cache: ByteLru[tuple[str, str], torch.Tensor], model_name: str) -> None:
+        self._cache, self._model_name = cache, model_name
 
-    def own(self, sample: Sample, batch: CameraBatch | None = None) -> torch.Tensor:
-        key = (self._model_name, sample.token)
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        bev = super().own(sample, batch)
-        self._cache.put(key, bev)
-        return bev
+    def get(self, token: str) -> torch.Tensor | None:
+        return self._cache.get((self._model_name, token))
+
+    def put(self, token: str, bev: torch.Tensor) -> None:
+        self._cache.put((self._model_name, token), bev)
 
 
 def tensor_bytes(tensor: torch.Tensor) -> int:

@@ -170,7 +170,7 @@ def test_encoded_and_history_caches_stay_under_their_budgets(long_split):
         tokens = [t for scene in long_split.samples for t in scene]
         reference = backend.qa.ask(BASELINE, tokens[1], YES_NO_Q).result(timeout=300)
         entry = backend.qa._encoded.get((BASELINE, tokens[1]))
-        history = backend.qa._bev[BASELINE]._cache.get((BASELINE, tokens[0]))  # tokens[1]'s history
+        history = backend.qa._history.get((BASELINE, tokens[0]))  # tokens[1]'s history
         assert entry is not None and history is not None
         # Room for two entries of each, whatever the tiny model's sizes are.
         budgets = CacheBudgets(
@@ -189,17 +189,16 @@ def test_encoded_and_history_caches_stay_under_their_budgets(long_split):
             for name in (BASELINE, DISTILLED):
                 small.ask(name, token, YES_NO_Q, with_faithfulness=False).result(timeout=300)
                 assert small._encoded.bytes_used <= budgets.encoded_bytes
-                assert small._bev[name]._cache.bytes_used <= budgets.history_bytes
+                assert small._history.bytes_used <= budgets.history_bytes
         assert len(small._encoded) == 2 and small._encoded.full
-        assert small._bev[BASELINE]._cache is small._bev[DISTILLED]._cache  # one budget for both models
-        assert len(small._bev[BASELINE]._cache) == 2
+        assert len(small._history) == 2  # one budget for both models
         # Whatever is cached or not, the answers are the same.
         for service in (small, off):
             again = service.ask(BASELINE, tokens[1], YES_NO_Q).result(timeout=300)
             assert again.answer.token_ids == reference.answer.token_ids
             assert torch.allclose(again.attention.whole, reference.attention.whole)
             assert again.faithfulness is not None and reference.faithfulness is not None
-        assert len(off._encoded) == 0 and len(off._bev[BASELINE]._cache) == 0
+        assert len(off._encoded) == 0 and len(off._history) == 0
     finally:
         for service in services:
             service.close()

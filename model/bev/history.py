@@ -12,7 +12,7 @@ Three ways of using the rule, by what the caller has:
 - :func:`encode_items`: a batch of split items, in the encoder's current mode and grad mode (training);
 - :class:`FrozenBev`: a frozen encoder's features per sample token, computed once (align, plan,
   open-loop evaluation);
-- :class:`KeyFrameBev`: one BevLM's BEV per sample token with an LRU of the no-history BEVs (the viewer's
+- :class:`KeyFrameBev`: one BevLM's BEV per sample token with a cache of the no-history BEVs (the viewer's
   worker and the QA evaluation), so stepping through a scene encodes each frame's own BEV once.
 
 The closed loop, which renders its frames instead of reading them, calls :func:`history_bev` itself.
@@ -21,8 +21,8 @@ The closed loop, which renders its frames instead of reading them, calls :func:`
 from __future__ import annotations
 
 import contextlib
-from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from typing import Protocol
 
 import torch
 from torch import Tensor, nn
@@ -156,13 +156,35 @@ class FrozenBev:
         return torch.stack([self._store[item.token] for item in items])
 
 
+class BevCache(Protocol):
+    """Where :class:`KeyFrameBev` keeps the no-history BEVs by sample token: a dict (unbounded, the
+    evaluation) or the viewer's byte-bounded cache shared by its models."""
+
+    def get(self, token: str) -> Tensor | None: ...
+
+    def put(self, token: str, bev: Tensor) -> None: ...
+
+
+class DictBevCache:
+    """Every no-history BEV kept: an evaluation pass asks about a split once."""
+
+    def __init__(self) -> None:
+        self._bevs: dict[str, Tensor] = {}
+
+    def get(self, token: str) -> Tensor | None:
+        return self._bevs.get(token)
+
+    def put(self, token: str, bev: Tensor) -> None:
+        self._bevs[token] = bev
+
+
 class KeyFrameBev:
     """One BevLM's encoder features of single key frames by sample token, with the history rule.
 
     ``encode`` is ``BevLM.encode`` (BEV features, or image features for image tokens), ``encoder`` the
     module it runs (for :func:`history_bev`), ``load_sample`` reads a sample by token. The no-history
-    BEVs are kept in an LRU of ``max_entries`` (None: unbounded), since the next frame needs this one's.
-    Not thread-safe: one caller thread (the viewer's model worker, the evaluation loop)."""
+    BEVs go into ``cache`` (default: all kept), since the next frame needs this one's. Not thread-safe
+    beyond what ``cache`` is: one caller thread (the viewer's model worker, the evaluation loop)."""
 
     def __init__(
         self,
@@ -171,11 +193,11 @@ class KeyFrameBev:
         load_sample: Callable[[str], Sample],
         image_hw: tuple[int, int],
         history: bool,
-        max_entries: int | None = None,
+        cache: BevCache | None = None,
     ) -> None:
         self._encode, self._encoder, self._load = encode, encoder, load_sample
-        self.image_hw, self.history, self.max_entries = image_hw, history, max_entries
-        self._own: OrderedDict[str, Tensor] = OrderedDict()
+        self.image_hw, self.history = image_hw, history
+        self._own: BevCache = cache if cache is not None else DictBevCache()
 
     @torch.no_grad()
     def features(self, sample: Sample) -> Tensor:
@@ -194,12 +216,9 @@ class KeyFrameBev:
         """(1, C, rows, cols) ``sample``'s :func:`history_bev`, cached."""
         hit = self._own.get(sample.token)
         if hit is not None:
-            self._own.move_to_end(sample.token)
             return hit
         bev = history_bev(
             self._encoder, batch if batch is not None else samples_to_batch([sample], self.image_hw)
         )
-        self._own[sample.token] = bev
-        while self.max_entries is not None and len(self._own) > self.max_entries:
-            self._own.popitem(last=False)
+        self._own.put(sample.token, bev)
         return bev
