@@ -13,9 +13,9 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from test_browser import CHROMIUM, CHROMIUM_ARGS, QUESTION_INPUT
+from test_browser import CHROMIUM, CHROMIUM_ARGS, QUESTION_INPUT, open_page
 from test_session import TinySplit, make_backend
-from viewer_server import Served, serve_viewer, wait_until
+from viewer_server import serve_viewer, wait_until
 
 from app.chat import MAP_EXPLAINS, safe_text
 from app.config import resolve_dataset
@@ -61,19 +61,6 @@ def watch_errors(page, errors: list[str]) -> None:
     page.on("pageerror", lambda e: errors.append(f"page error: {e}"))
 
 
-def open_tab(browser, served: Served, errors: list[str]) -> tuple[object, TabUi]:
-    """A new page on the viewer, once its tab is built, with the server's TabUi for it."""
-    before = set(served.tabs)
-    page = browser.new_page(viewport={"width": 1600, "height": 1000})
-    watch_errors(page, errors)
-    page.goto(served.url)
-    page.get_by_role("button", name="Ask", exact=True).wait_for(timeout=120_000)
-    wait_until(lambda: len(set(served.tabs) - before) == 1, 120, "the page's tab")
-    (tab_id,) = set(served.tabs) - before
-    page.locator("img").first.wait_for(timeout=120_000)
-    return page, served.tabs[tab_id]
-
-
 # Sums of the RGB values of every picture of size (w, h) on the page, as drawn by the browser.
 PAGE_PICTURE_SUMS = """([w, h]) => Array.from(document.images)
     .filter(img => img.complete && img.naturalWidth === w && img.naturalHeight === h)
@@ -107,7 +94,7 @@ def test_four_tabs_ask_at_once_and_each_sees_only_its_own(backend, browser):
     # from building the tabs in time; this test is about answers and maps, and the world shows in the
     # single-page tests.
     with serve_viewer(backend, show_world=False) as served:
-        pages = [open_tab(browser, served, errors) for _ in range(TABS)]
+        pages = [open_page(browser, served.url, served.tabs, (1600, 1000), errors) for _ in range(TABS)]
         try:
             assert pages[0][1].session.num_samples >= TABS
             questions = []
