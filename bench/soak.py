@@ -10,8 +10,10 @@ own protocol, one tab each) ask the key frames' DriveLM questions across both sc
 with the baseline, the distilled and both models in turn, one question after another, until
 ``--minutes`` have passed; the questions in flight then finish.
 
-Figures: the server's RSS every 10 s, and its growth from the end of the warm-up (the first
-``--warmup-minutes``) to the end; answer latency (click to chat update) p50 / p95 per window of
+Figures: the server's RSS every 10 s, and its growth from the end of the warm-up to the end. The
+warm-up is the first ``--warmup-minutes``, or, for a server the soak starts, until the last of its
+caches has logged that it is full when that comes later (``caches_full_s``): growth after that is not
+a cache filling; answer latency (click to chat update) p50 / p95 per window of
 ``--window-minutes``; lost answers (no answer, or a failure, within the answer timeout), swapped answers
 (a chat turn showing another question or another key frame's ground truth), busy replies. The goals:
 RSS growth after warm-up <= 50 MB, last-window p95 <= 1.2 x the first, 0 lost, 0 swapped.
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -49,6 +52,7 @@ START_TIMEOUT_S = 1800.0  # the demo world is generated on a first start
 ANSWER_TIMEOUT_S = 900.0  # the viewer's own bound on a question
 GOAL_RSS_GROWTH_MB = 50.0
 GOAL_P95_RATIO = 1.2
+CACHE_FULL = re.compile(r"app\.cache: (.+?) cache is full")
 
 
 @dataclass(frozen=True)
@@ -110,8 +114,24 @@ def _key(question: str) -> str:
     return " ".join(safe_text(question).lower().split())
 
 
-def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
-    """serve.py on a free port; (process, ws URL) once it says it is ready."""
+class CachesFull:
+    """When each of the server's caches said it is full (``app.cache``'s one INFO line per cache), in
+    seconds since ``t0``: after the last of them, memory that still grows is not a cache filling."""
+
+    def __init__(self) -> None:
+        self.t0 = time.monotonic()
+        self.at_s: dict[str, float] = {}
+
+    def watch(self, lines) -> None:
+        for line in lines:  # also keeps the server's pipe drained
+            match = CACHE_FULL.search(line)
+            if match is not None:
+                self.at_s.setdefault(match.group(1), round(time.monotonic() - self.t0, 1))
+
+
+def start_server(args: argparse.Namespace, caches: CachesFull) -> tuple[subprocess.Popen, str]:
+    """serve.py on a free port; (process, ws URL) once it says it is ready. Its later log lines go to
+    ``caches``."""
     cmd = [sys.executable, str(REPO / "serve.py"), "--port", "0", "--dataroot", str(args.dataroot)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + START_TIMEOUT_S
@@ -119,7 +139,7 @@ def start_server(args: argparse.Namespace) -> tuple[subprocess.Popen, str]:
     for line in proc.stdout:
         if line.startswith("BEVLM Viewer ready: "):
             url = line.split()[3].replace("http://", "ws://")
-            threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
+            threading.Thread(target=caches.watch, args=(proc.stdout,), daemon=True).start()
             return proc, url
         if time.monotonic() > deadline:
             break
@@ -224,7 +244,8 @@ def main() -> None:
 
     requests = plan(args.dataroot)
     load_before = os.getloadavg()
-    proc, url = start_server(args) if args.url is None else (None, args.url)
+    caches = CachesFull()
+    proc, url = start_server(args, caches) if args.url is None else (None, args.url)
     pid = proc.pid if proc is not None else args.pid
     rss: list[tuple[float, float]] = []
     outcomes: list[Outcome] = []  # list.append is atomic under the GIL
@@ -232,6 +253,7 @@ def main() -> None:
     stop = threading.Event()
     try:
         t0 = time.monotonic()
+        caches.t0 = t0
         deadline = t0 + args.minutes * 60
 
         def sample_rss() -> None:
@@ -261,7 +283,9 @@ def main() -> None:
         if proc is not None:
             stop_server(proc)
 
-    warm = [mb for t, mb in rss if t >= args.warmup_minutes * 60] or [rss[-1][1]]
+    # Warm-up: --warmup-minutes, or until the last cache said it is full where that was later.
+    warmup_end_s = max([args.warmup_minutes * 60, *caches.at_s.values()])
+    warm = [mb for t, mb in rss if t >= warmup_end_s] or [rss[-1][1]]
     per_window = windows(outcomes, args.window_minutes * 60)
     p95s = [w["p95_s"] for w in per_window if w["p95_s"] is not None]
     lost = sum(not o.answered and not o.busy for o in outcomes) + len(errors)
@@ -278,6 +302,8 @@ def main() -> None:
         "lost": lost,
         "swapped": swapped,
         "busy": sum(o.busy for o in outcomes),
+        "warmup_end_s": warmup_end_s,
+        "caches_full_s": caches.at_s if proc is not None else "not seen: the server's log is its own (--url)",
         "rss_mb": {
             "start": rss[0][1],
             "after_warmup": warm[0],
