@@ -12,6 +12,8 @@ import json
 import sys
 from pathlib import Path
 
+from model.eval.results_json import PIPELINE_FILE
+
 
 def _stage_rows(chain: list[dict]) -> list[str]:
     rows = ["| stage | items | steps × batch | samples/s | wall | machine |", "|" + " --- |" * 6]
@@ -133,7 +135,7 @@ def _learning_curve(directory: Path) -> list[str]:
 def _pipeline_wall(directory: Path) -> list[str]:
     """The whole pipeline's wall time as ``scripts/train_shipped.sh`` recorded it (data generation, the
     stages, the stage check and the learning curve), beside the stages' own sum below."""
-    record = _record(directory, "pipeline.json")
+    record = _record(directory, PIPELINE_FILE)
     if record is None:
         return []
     wall_min = record["wall_s"] / 60

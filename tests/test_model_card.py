@@ -1,0 +1,64 @@
+"""scripts/model_card.py: the committed cards are what the records beside the weights say, and each
+optional record (pipeline wall time, stage check, learning curve) appears on the card when it is there."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "scripts"))
+from model_card import main, model_card  # noqa: E402
+
+CARDS = sorted(p.parent for p in (REPO / "checkpoints").glob("**/MODEL_CARD.md"))
+
+
+@pytest.mark.parametrize("directory", CARDS, ids=lambda p: str(p.relative_to(REPO)))
+def test_committed_card_is_a_fresh_render(directory):
+    # Written by the pipeline from config.json and its records: a card that differs has drifted.
+    assert (directory / "MODEL_CARD.md").read_text(encoding="utf-8") == model_card(directory)
+
+
+def _distilled() -> Path:
+    for directory in CARDS:
+        if (directory / "config.json").is_file() and directory.name == "distilled":
+            return directory
+    pytest.skip("no distilled checkpoint with a card in this checkout")
+
+
+def test_optional_records_come_and_go_with_their_files(tmp_path):
+    source = _distilled()
+    card_dir = tmp_path / "distilled"
+    card_dir.mkdir()
+    shutil.copy(source / "config.json", card_dir / "config.json")
+    bare = model_card(card_dir)
+    for heading in ("## Learning curve", "## Stage check before align", "data generation to learning curve"):
+        assert heading not in bare
+    (card_dir / "pipeline.json").write_text(json.dumps({"wall_s": 5430.0}))
+    (card_dir / "stage_check.json").write_text(
+        json.dumps(
+            {
+                "val_questions": 80,
+                "val_frames": 20,
+                "train_frames": 400,
+                "sees": False,
+                "scores": {"probe": {"accuracy": 0.75, "yes_recall": 0.1, "ci_vs_majority": [-0.03, 0.07]}},
+                "train_accuracy": {"probe": 0.97},
+            }
+        )
+    )
+    (card_dir / "learning_curve.json").write_text(
+        json.dumps(
+            {"points": [{"run": "runs/detect", "step": 140, "train_s": 600.0, "mAP": 0.012, "NDS": 0.03}]}
+        )
+    )
+    assert main([str(card_dir)]) == 0
+    card = (card_dir / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert "data generation to learning curve: 90 min" in card
+    assert "| probe | 75.0 % | 0.100 | [-3.0, +7.0] | 97.0 % |" in card and "Sees: **False**" in card
+    assert "| detect | 140 | 10 min | 0.012 | 0.030 |  |" in card
+    assert "![learning curve]" not in card  # no PNG beside it: no broken image link
