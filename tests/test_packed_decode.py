@@ -18,7 +18,15 @@ from transformers.modeling_gguf_pytorch_utils import LlamaTensorProcessor
 from model.lm.bevlm import BevLM, BevLmConfig
 from model.lm.gguf_blocks import q4_1_linears
 from model.lm.llm import HfDirSpec, SmolLM2Spec, TinySpec, build_tiny_tokenizer, load_llm
-from model.lm.packed import DECODE_MAX_TOKENS, GROUP_SIZE, Int4Groups, PackedLinear, pack_for_decode
+from model.lm.packed import (
+    DECODE_MAX_TOKENS,
+    GROUP_SIZE,
+    HEAD_CANDIDATES,
+    DecodeHead,
+    Int4Groups,
+    PackedLinear,
+    pack_for_decode,
+)
 from model.lm.projector import ProjectorConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,6 +120,37 @@ def test_packed_linear_uses_the_kernel_for_few_tokens_and_the_dense_weight_other
     assert torch.equal(x.grad, dense.weight.sum(0).expand_as(x))
     with pytest.raises(ValueError, match="cannot pack"):
         PackedLinear(torch.nn.Linear(40, 48), q4_1_like(48, 64))
+
+
+def test_decode_head_picks_the_fp32_heads_token_and_gives_its_values():
+    g = torch.Generator().manual_seed(0)
+    weight = torch.randn(4096, 96, generator=g) * 0.1
+    head = DecodeHead(weight)
+    for seed in range(20):
+        hidden = torch.randn(96, generator=torch.Generator().manual_seed(seed)) * 8
+        masked = [int(torch.argmax(weight @ hidden))] if seed % 2 else []  # the best one banned: the next
+        full = weight @ hidden
+        full[masked] = float("-inf")
+        logits = head.logits(hidden, masked)
+        assert int(logits.argmax()) == int(full.argmax())
+        top = full.topk(HEAD_CANDIDATES // 2).indices  # the likeliest carry the fp32 head's values
+        torch.testing.assert_close(logits[top], full[top], rtol=1e-5, atol=1e-5)
+        assert torch.isinf(logits[masked]).all() if masked else True
+        finite = torch.isfinite(full)
+        assert (logits - full)[finite].abs().max() < 0.01 * full[finite].abs().max()  # the bf16 read
+    assert head.steps == 20 and head.fallbacks == 0
+
+
+def test_decode_head_falls_back_to_fp32_when_the_bound_cannot_decide():
+    # Logits that differ by less than bf16 can tell apart: the bound cannot rule out the tokens outside
+    # the candidates, so the step runs the fp32 head and still picks its token.
+    base = torch.randn(96, generator=torch.Generator().manual_seed(1))
+    weight = base.expand(4096, 96) + torch.randn(4096, 96, generator=torch.Generator().manual_seed(2)) * 1e-5
+    head = DecodeHead(weight)
+    hidden = torch.randn(96, generator=torch.Generator().manual_seed(3))
+    logits = head.logits(hidden, [])
+    assert head.fallbacks == 1
+    assert torch.equal(logits, weight @ hidden)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -285,6 +285,7 @@ class BevLM(nn.Module):
         self.projector = MlpProjector(projector_in, llm.hidden_size)
         self.llm = llm.model
         self.tokenizer = llm.tokenizer
+        self._decode_head = llm.decode.head if llm.decode is not None else None
         self.llm.requires_grad_(False)
         self.llm.eval()
         if self.llm.config._attn_implementation != BEVLM_ATTENTION:  # sdpa plus capture, see above
@@ -630,10 +631,12 @@ class BevLM(nn.Module):
                 bev_capture=capture,
             ).last_hidden_state[:, -1]  # (1, hidden)
             start += embeds.shape[1]
-            logits = head(hidden)[0].float()  # (V,)
-            logits[self._banned_ids] = float("-inf")
-            if len(token_ids) < min_new_tokens:
-                logits[list(self._stop_ids)] = float("-inf")
+            masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
+            if self._decode_head is not None:  # the packed path: the fp32 head's choice, read in bf16
+                logits = self._decode_head.logits(hidden[0], masked)  # (V,)
+            else:
+                logits = head(hidden)[0].float()  # (V,)
+                logits[masked] = float("-inf")
             next_id = int(torch.argmax(logits))
             if next_id in self._stop_ids:
                 finished = True

@@ -21,16 +21,20 @@ while the fp32 matmul's barely does, so the packed form wins up to :data:`DECODE
 and loses beyond (one AVX2 core, SmolLM2's 210 linears: 23 vs 52 ms at 1 token, 80 vs 93 ms at 8,
 120 vs 108 ms at 12).
 
-The LM head stays dense fp32: SmolLM2's GGUF stores it (tied to the embeddings) as Q8_0, 8-bit values
-the 4-bit form cannot hold, and a bf16 head's rounded logits (a step of 1/16 at a logit of 16) flip
-greedy choices: on 21 answers, 4-bit layers with an fp32 head matched the fp32 path's tokens in 19,
-with a bf16 head in 14.
+The LM head is the largest single read of a step (SmolLM2: 49,152 x 576 fp32, 113 MB, 9.5 ms of a
+~60 ms token on two cores). Its weights stay fp32 (SmolLM2's GGUF stores them, tied to the embeddings,
+as Q8_0, which the 4-bit form cannot hold), and a bf16 head's rounded logits alone flip greedy choices
+(a step of 1/16 at a logit of 16: on 21 answers, 4-bit layers with an fp32 head matched the fp32 path's
+tokens in 19, with a bf16 head in 14). :class:`DecodeHead` reads a bf16 copy (half the bytes) to find
+the :data:`HEAD_CANDIDATES` likeliest tokens, rescores them on the fp32 rows, and proves with a rounding
+bound that no other token can beat the best of them; where the bound cannot, it runs the fp32 head.
+Its greedy choice is therefore the fp32 head's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +48,15 @@ DECODE_MAX_TOKENS = 8
 _N_MULTIPLE = 16
 # int4pack's inner K tiling; the CPU kernel accepts any of 2, 4, 8 and reads the same values.
 _INNER_K_TILES = 2
+# Tokens the bf16 head hands to the fp32 rows; more only widen the margin the bound has to beat.
+HEAD_CANDIDATES = 64
+# Rounding to bf16 (8 significant bits) moves a value by at most 2^-9 of itself. One logit from bf16
+# hidden state and weights: sum_i x_i w_i (1 + d_i) with |d_i| <= 2^-8 (two roundings), so the error is
+# at most 2^-8 sum_i |x_i w_i| <= 2^-8 |x| |w| (Cauchy-Schwarz), accumulated in fp32; the logit itself is
+# then rounded to bf16 (2^-9 of its size). Both are doubled for the fp32 accumulation's own error and
+# any kernel that rounds once more.
+_BF16_PRODUCT_ERROR = 2.0**-7
+_BF16_OUTPUT_ERROR = 2.0**-8
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
@@ -126,6 +139,49 @@ class PackedLinear(nn.Module):
         return out if self.bias is None else out + self.bias
 
 
+class DecodeHead:
+    """Greedy decoding's LM head: the fp32 head's argmax from a bf16 read of the weights (module
+    docstring). ``weight`` is the model's fp32 head weight (V, hidden), shared, not copied."""
+
+    def __init__(self, weight: torch.Tensor) -> None:
+        self.weight = weight.detach()
+        self.weight_bf16 = self.weight.to(torch.bfloat16)  # (V, hidden)
+        self.max_row_norm = float(self.weight.float().norm(dim=1).max())
+        self.steps = 0
+        self.fallbacks = 0  # steps where the bound could not rule out the other tokens
+
+    @property
+    def added_bytes(self) -> int:
+        return self.weight_bf16.numel() * self.weight_bf16.element_size()
+
+    @property
+    def bytes_per_token(self) -> int:
+        """The bf16 read and the candidates' fp32 rows (a fallback reads the fp32 head as well)."""
+        return self.added_bytes + HEAD_CANDIDATES * self.weight.shape[1] * self.weight.element_size()
+
+    def logits(self, hidden: torch.Tensor, masked: list[int]) -> torch.Tensor:  # (hidden,) -> (V,)
+        """float32 logits whose argmax is the fp32 head's with ``masked`` ids at -inf: the candidates'
+        values are the fp32 head's, the others the bf16 read's (close, for the log-probability)."""
+        self.steps += 1
+        approx = F.linear(hidden.to(torch.bfloat16), self.weight_bf16).float()  # (V,)
+        approx[masked] = float("-inf")
+        top_approx, top = approx.topk(HEAD_CANDIDATES)
+        exact = F.linear(hidden.float(), self.weight[top])  # (K,) the fp32 head's values
+        best = float(exact.max())
+        # Every token outside the candidates reads at most top_approx[-1] in bf16, so in fp32 at most
+        # that plus the bound; below the best candidate, none of them can be the argmax.
+        outside = float(top_approx[-1])
+        bound = _BF16_PRODUCT_ERROR * float(hidden.float().norm()) * self.max_row_norm
+        bound += _BF16_OUTPUT_ERROR * max(abs(outside), abs(best))
+        if not outside + bound < best:
+            self.fallbacks += 1
+            full = F.linear(hidden.float(), self.weight)
+            full[masked] = float("-inf")
+            return full
+        approx[top] = exact
+        return approx
+
+
 @dataclass(frozen=True)
 class DecodeWeights:
     """What packing did to a model: how many layers, the bytes one decoded token reads, and the memory the
@@ -134,8 +190,9 @@ class DecodeWeights:
     packed_linears: int  # decoder-layer linears in the 4-bit form
     dense_linears: int  # decoder-layer linears left dense (a shape the kernel does not take)
     bytes_per_token: int  # weight bytes one decoding step reads on the packed path, the fp32 head included
-    added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros)
+    added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros, bf16 head)
     source: str  # where the 4-bit values came from: "gguf" (the file's own integers) or "quantized"
+    head: DecodeHead | None = field(default=None, compare=False)  # the greedy head
 
 
 def pack_for_decode(model: PreTrainedModel, groups: Mapping[str, Int4Groups] | None = None) -> DecodeWeights:
@@ -168,12 +225,12 @@ def pack_for_decode(model: PreTrainedModel, groups: Mapping[str, Int4Groups] | N
         packed += 1
         bytes_per_token += module.packed_bytes
         added += module.packed_bytes
-    head = model.get_output_embeddings().weight
-    bytes_per_token += head.numel() * head.element_size()
+    head = DecodeHead(model.get_output_embeddings().weight)
     return DecodeWeights(
         packed_linears=packed,
         dense_linears=dense,
-        bytes_per_token=bytes_per_token,
-        added_bytes=added,
+        bytes_per_token=bytes_per_token + head.bytes_per_token,
+        added_bytes=added + head.added_bytes,
         source="quantized" if groups is None else "gguf",
+        head=head,
     )
