@@ -4,6 +4,7 @@ optional record (pipeline wall time, stage check, learning curve) appears on the
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -17,10 +18,17 @@ from model_card import main, model_card  # noqa: E402
 CARDS = sorted(p.parent for p in (REPO / "checkpoints").glob("**/MODEL_CARD.md"))
 
 
+def _without_scene_counts(card: str) -> str:
+    """The card's data-generation command reads the scene counts off the training data on disk
+    (``N`` where it is absent, as in a fresh clone); everything else comes from the checkpoint."""
+    return re.sub(r"--scenes (\d+|N)", "--scenes N", card)
+
+
 @pytest.mark.parametrize("directory", CARDS, ids=lambda p: str(p.relative_to(REPO)))
 def test_committed_card_is_a_fresh_render(directory):
     # Written by the pipeline from config.json and its records: a card that differs has drifted.
-    assert (directory / "MODEL_CARD.md").read_text(encoding="utf-8") == model_card(directory)
+    committed = (directory / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert _without_scene_counts(committed) == _without_scene_counts(model_card(directory))
 
 
 def _distilled() -> Path:
