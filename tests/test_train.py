@@ -215,6 +215,21 @@ def test_detect_loss_decreases_on_a_repeated_batch(split_dir, tmp_path):
     assert sum(losses[-3:]) < 0.9 * sum(losses[:3])
 
 
+def test_augmented_detect_is_seeded_by_stream_position_and_moves_the_targets(split_dir, tmp_path):
+    """Two runs with BEV augmentation train the same weights (the frames are drawn from the seed and
+    each sample's stream position, so a resumed run sees the same batches); a run without it differs."""
+    config = write_config(tmp_path / "c.json", {"detect": {"augment": {"rotate_deg": 45.0}}})
+    for name in ("a", "b"):
+        assert train("detect", split_dir, tmp_path / name, "--config", str(config), "--steps", "3") == 0
+    assert train("detect", split_dir, tmp_path / "plain", "--steps", "3") == 0
+    a, b, plain = (weights(tmp_path / n) for n in ("a", "b", "plain"))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert any(not torch.equal(a[key], plain[key]) for key in a)
+    augmented = [r["heatmap"] for r in metrics(tmp_path / "a", "detect")]
+    assert augmented != [r["heatmap"] for r in metrics(tmp_path / "plain", "detect")]
+
+
 def test_align_loss_decreases_on_a_repeated_batch(split_dir, chain, tmp_path):
     config = write_config(
         tmp_path / "c.json",

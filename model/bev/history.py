@@ -27,6 +27,7 @@ from typing import Protocol
 import torch
 from torch import Tensor, nn
 
+from model.bev.augment import transform_batch, transform_motion
 from model.bev.encoder import BevEncoder, BevEncoderOutput
 from model.bev.inputs import CameraBatch, ego_motion, samples_to_batch
 from model.data.sample import Sample
@@ -74,12 +75,21 @@ def encode_items_full(
     image_hw: tuple[int, int],
     history: bool,
     device: torch.device,
+    T_aug_from_ego: Tensor | None = None,
 ) -> BevEncoderOutput:
     """As :func:`encode_items`, with the current frames' depth logits (the detect stage's pixel loss);
-    ``image_features`` is left empty (the two batches' features are not needed together)."""
+    ``image_features`` is left empty (the two batches' features are not needed together).
+
+    ``T_aug_from_ego`` (B, 4, 4), one per item (``model.bev.augment``): each item, and its previous key
+    frame, is encoded in that augmented ego frame instead of its own."""
     samples = [split.sample(item.token) for item in items]
+
+    def cameras(indices: list[int], frames: list[Sample]) -> CameraBatch:
+        batch = samples_to_batch(frames, image_hw).to(device)
+        return batch if T_aug_from_ego is None else transform_batch(batch, T_aug_from_ego[indices])
+
     if not history:
-        out = encoder.encode(samples_to_batch(samples, image_hw).to(device))
+        out = encoder.encode(cameras(list(range(len(items))), samples))
         return BevEncoderOutput(bev=out.bev, image_features=[], depth_logits=out.depth_logits)
     with_prev = [i for i, item in enumerate(items) if item.prev_token is not None]
     without = [i for i, item in enumerate(items) if item.prev_token is None]
@@ -92,15 +102,16 @@ def encode_items_full(
             depths[i] = None if out.depth_logits is None else out.depth_logits[j]
 
     if without:
-        scatter(without, encoder.encode(samples_to_batch([samples[i] for i in without], image_hw).to(device)))
+        scatter(without, encoder.encode(cameras(without, [samples[i] for i in without])))
     if with_prev:
         prevs = [split.sample(items[i].prev_token) for i in with_prev]  # type: ignore[arg-type]
-        prev_bev = history_bev(encoder, samples_to_batch(prevs, image_hw).to(device))  # (b, C, rows, cols)
+        prev_bev = history_bev(encoder, cameras(with_prev, prevs))  # (b, C, rows, cols)
         motion = torch.stack([ego_motion(p, samples[i]) for p, i in zip(prevs, with_prev, strict=True)])
-        batch = samples_to_batch([samples[i] for i in with_prev], image_hw).to(device)
-        scatter(
-            with_prev, encoder.encode(batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=motion.to(device))
-        )
+        motion = motion.to(device)
+        if T_aug_from_ego is not None:
+            motion = transform_motion(motion, T_aug_from_ego[with_prev])
+        batch = cameras(with_prev, [samples[i] for i in with_prev])
+        scatter(with_prev, encoder.encode(batch, prev_bev=prev_bev, T_prev_ego_from_cur_ego=motion))
     depth = None if depths[0] is None else torch.stack(depths)  # type: ignore[arg-type]
     return BevEncoderOutput(bev=torch.stack(bevs), image_features=[], depth_logits=depth)  # type: ignore[arg-type]
 

@@ -21,6 +21,7 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
+from model.bev.augment import BevAugmentConfig
 from model.bev.backbone import BackboneConfig
 from model.bev.detection import DetectionConfig
 from model.bev.encoder import BevEncoderConfig
@@ -118,6 +119,9 @@ class DetectConfig:
     # Weight of the LiDAR-supervised per-pixel depth and class losses (``model.bev.depth``; BEVDepth's
     # lever), added to the detection loss. Needs ``model.encoder.depth_bins`` > 0; 0: not trained.
     depth_weight: float = 0.0
+    # BEV data augmentation (``model.bev.augment``): each training sample is encoded in a randomly
+    # rotated and mirrored ego frame, its boxes moved with it; None: every sample in its own frame.
+    augment: BevAugmentConfig | None = None
 
     def __post_init__(self) -> None:
         if self.depth_weight < 0:

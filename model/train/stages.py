@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from transformers import AutoModelForCausalLM
 
 from model.assemble import build_bevlm
+from model.bev.augment import random_ego_transform, transform_box
 from model.bev.depth import PixelTargets, pixel_loss, sample_pixel_targets, stack_targets
 from model.bev.detection import DetectionHead, DetectionOutput, build_targets, detection_loss
 from model.bev.encoder import BevEncoder
@@ -230,10 +231,21 @@ class DetectStage(_StageBase):
 
     def loss(self, slots) -> StepLoss:
         items = self._items(slots)
-        out = encode_items_full(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
-        losses = per_sample_detection(
-            self.detection(out.bev), [self.split.sample(i.token).boxes for i in items], self.detection
+        boxes = [self.split.sample(i.token).boxes for i in items]
+        T_aug_from_ego = None
+        augment = self.config.detect.augment
+        if augment is not None:
+            # Seeded by the sample's stream position, so a resumed run draws the same frames.
+            frames = [
+                random_ego_transform(augment, np.random.default_rng([self.config.seed, slot.position]))
+                for slot in slots
+            ]
+            boxes = [tuple(transform_box(b, T) for b in bs) for bs, T in zip(boxes, frames, strict=True)]
+            T_aug_from_ego = torch.from_numpy(np.stack(frames)).float()  # (B, 4, 4)
+        out = encode_items_full(
+            self.encoder, self.split, items, *_encoding(self.config.model), self.device, T_aug_from_ego
         )
+        losses = per_sample_detection(self.detection(out.bev), boxes, self.detection)
         total = torch.stack([loss.total for loss in losses]).sum()
         parts = {
             "heatmap": sum(float(x.heatmap.detach()) for x in losses),
