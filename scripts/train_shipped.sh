@@ -20,7 +20,8 @@ tally() {
   SINCE=$now
 }
 [ -d data/train/v1.0-train ] || $PY -m model.data.world --out data/train --split train --scenes "$TRAIN_SCENES"
-[ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val --scenes 1
+# Val: the split's default, four 5 s scenes (every detection class within the devkit's ranges).
+[ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val
 tally
 D="--data data/train --val data/val --config $CONFIG"
 stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished artifact

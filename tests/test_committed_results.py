@@ -72,7 +72,11 @@ def test_shipped_checkpoints_answer_committed_questions_as_before(tmp_path_facto
 
     torch.set_num_threads(2)
     root = tmp_path_factory.mktemp("committed_val")
-    generate_split(root, default_config("val", scenes=1), progress=False)
+    # The split the run recorded; runs from before it was recorded used one 20 s scene.
+    meta = json.loads((RESULTS / "results.json").read_text())["meta"]
+    recorded = meta.get("val_split") or {"scenes": 1, "seconds": 20.0}
+    overrides = {k: v for k, v in recorded.items() if k != "split"}
+    generate_split(root, default_config("val", **overrides), progress=False)
     split = TrainSplit(root)
     llm = load_llm(SmolLM2Spec())
     for name in ("baseline", "distilled"):

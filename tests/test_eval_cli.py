@@ -93,7 +93,9 @@ def test_quick_writes_every_file(quick):
     out, _, _ = quick
     for name in ("README.md", "tables.md", "results.json", "drivelm_test.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    json.loads((out / "results.json").read_text())
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    # The quick val split as generated: enough to make it again (tests/test_committed_results.py does).
+    assert meta["val_split"] == {"split": "val", "scenes": 1, "seed": 2000, "scale": 0.1, "seconds": 4.0}
     for name in ("existence_per_class.png", "l2_vs_horizon.png", "neuroncap_per_type.png"):
         assert (out / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     readme = (out / "README.md").read_text()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from model.data.ego3d import load_ego3d
 from model.data.geometry import MOVING_SPEED_MPS, invert_transform
 from model.data.nuscenes import TABLE_NAMES, NuScenes
 from model.data.sample import CAMERA_NAMES, CATEGORY_TO_DETECTION, DETECTION_CLASSES
+from model.data.split import TrainSplit
 from model.data.world import generate
 from model.data.world.__main__ import main as cli_main
 from model.data.world.agents import (
@@ -396,3 +398,22 @@ def test_renders_a_car_right_beside_the_ego_camera() -> None:
     scene = build_scene(SplitConfig("val", scenes=1, seed=1, scale=0.1, seconds=1.0), 0)
     images = render_cameras(scene.state_at(scene.start_us), make_rig(0.5))
     assert all(image.shape == (450, 800, 3) for image in images.values())
+
+
+def test_the_default_val_split_holds_every_class_within_the_devkit_ranges(tmp_path: Path) -> None:
+    """Four 5 s scenes: each places all ten classes near the ego's start, and in 5 s they stay within
+    nuscenes-devkit's class ranges (detection_cvpr_2019), so the ground truth can score mAP 1."""
+    config = generate.default_config("val", scale=0.1, workers=1)
+    assert (config.scenes, config.seconds) == (4, 5.0)
+    generate.generate_split(tmp_path, config, progress=False)
+    ranges = {"traffic_cone": 30.0, "barrier": 30.0, "pedestrian": 40.0, "motorcycle": 40.0, "bicycle": 40.0}
+    split = TrainSplit(tmp_path)
+    within = Counter(
+        b.detection_class
+        for item in split.items
+        for b in split.sample(item.token).boxes
+        if b.detection_class is not None and b.distance <= ranges.get(b.detection_class, 50.0)
+    )
+    assert len(split.items) == 40
+    assert set(within) == set(DETECTION_CLASSES)
+    assert min(within.values()) >= 10, within

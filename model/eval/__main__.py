@@ -2,8 +2,8 @@
 
 Regenerates the paper's tables on this project's data (see ``model/eval/run.py``): OUT/README.md (each
 claim and whether this run reproduces it), tables.md, results.json, DriveLM-format predictions and
-plots/*.png. A missing val split is generated (``python -m model.data.world --out data/val --split val
---scenes 1``). ``--quick`` runs every table on a tiny generated split (cached in --data-cache) with one
+plots/*.png. A missing val split is generated (``python -m model.data.world --out data/val --split val``:
+4 scenes of 5 s). ``--quick`` runs every table on a tiny generated split (cached in --data-cache) with one
 or two questions per table: a smoke test of the wiring, not a result.
 
 Exit status: 0 done, 2 bad arguments or data.
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             data = args.data or Path("data") / args.split
             train = args.train_data
             if args.split == "val":
-                ensure_split(data, "val", 1, progress)
+                ensure_split(data, "val", None, progress)
             ensure_split(train, "train", TRAIN_SCENES, progress)
         options = EvalOptions(
             checkpoints=args.checkpoints,

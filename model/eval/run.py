@@ -47,7 +47,7 @@ from model.data.drivelm import DriveLMFile, iter_qa, load_drivelm, save_drivelm
 from model.data.ego3d import Ego3DItem, load_ego3d
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import TrainSplit, spread
-from model.data.world.generate import default_config, generate_split, split_exists
+from model.data.world.generate import default_config, generate_split, read_split_config, split_exists
 from model.data.world.questions import frame_objects, view_sectors
 from model.drive.closed_loop import ClosedLoopConfig, evaluate_closed_loop
 from model.drive.planning import summarize_over_seeds
@@ -192,13 +192,13 @@ class Progress:
 # Data
 
 
-def ensure_split(root: Path, split: str, scenes: int, progress: Progress) -> None:
-    """Generate a missing split with the command scripts/train_shipped.sh uses (seeded by default)."""
+def ensure_split(root: Path, split: str, scenes: int | None, progress: Progress) -> None:
+    """Generate a missing split with the command scripts/train_shipped.sh uses (seeded by default;
+    ``scenes`` None: the split's default count)."""
     if split_exists(root, split):
         return
-    progress.log(
-        f"{root} is missing: python -m model.data.world --out {root} --split {split} --scenes {scenes}"
-    )
+    count = "" if scenes is None else f" --scenes {scenes}"
+    progress.log(f"{root} is missing: python -m model.data.world --out {root} --split {split}{count}")
     generate_split(root, default_config(split, scenes=scenes), progress=False)
 
 
@@ -797,6 +797,8 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
             "commit": _commit() or "unknown (not a git checkout)",
             "timings_s": progress.seconds,
             "prediction_files": prediction_files,
+            # How the val split was generated (None: not a generated split), so it can be made again.
+            "val_split": _split_config(options.data),
         }
         document = results_json(sections, options, meta)
         (tmp / "results.json").write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
@@ -805,6 +807,14 @@ def run_evaluation(options: EvalOptions, command: str) -> Path:
     write_results(options.out, write)
     progress.log(f"done: {options.out}/README.md")
     return options.out
+
+
+def _split_config(root: Path) -> dict | None:
+    try:
+        config = read_split_config(root, "val")
+    except ValueError:
+        return None
+    return None if config is None else {k: v for k, v in dataclasses.asdict(config).items() if k != "workers"}
 
 
 def default_data_cache() -> Path:

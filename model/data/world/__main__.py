@@ -2,7 +2,7 @@
 
 Generates one split of the demo world as a nuScenes-format dataset with DriveLM and Ego3D questions
 (see ``model/data/world/generate.py``). Unset options take the split's defaults (demo: 2 scenes,
-seed 0; train: seed 1000; val: seed 2000; scale 0.5, 20 s scenes).
+seed 0; train: 8 scenes, seed 1000; val: 4 scenes of 5 s, seed 2000; scale 0.5, 20 s scenes).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 from model.data.world.generate import (
     DEFAULT_SCALE,
     DEFAULT_SCENES,
-    DEFAULT_SECONDS,
+    SPLIT_SECONDS,
     DEFAULT_SEED,
     SPLITS,
     default_config,
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         "--scale", type=float, help=f"camera size as a fraction of 1600x900 (default {DEFAULT_SCALE})"
     )
     parser.add_argument(
-        "--seconds", type=float, help=f"scene length in seconds (default {DEFAULT_SECONDS:g})"
+        "--seconds", type=float, help=f"scene length in seconds (default {SPLIT_SECONDS})"
     )
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--overwrite", action="store_true", help="replace the split if it exists")

@@ -52,6 +52,11 @@ DEFAULT_SEED = {"demo": 0, "train": 1000, "val": 2000}
 DEFAULT_SCENES = {"demo": 2, "train": 8, "val": 4}
 DEFAULT_SCALE = 0.5
 DEFAULT_SECONDS = 20.0
+# Val is four short scenes rather than one long one (the same 40 key frames): each scene places every
+# detection class near the ego's start, so in 5 s all ten stay within the devkit's class ranges (the
+# ground truth scored as a prediction gives mAP 1.0; one 20 s scene lost the bus and the trailer), and
+# four layouts are four independent units for the intervals.
+SPLIT_SECONDS = {"demo": DEFAULT_SECONDS, "train": DEFAULT_SECONDS, "val": 5.0}
 KEY_FRAME_HZ = 2.0
 JPEG_QUALITY = 90
 ANNOTATION_RANGE_M = 75.0  # boxes farther than this from the ego are not annotated
@@ -112,8 +117,13 @@ def read_split_config(root: Path, split: str) -> SplitConfig | None:
 
 
 def default_config(split: str, **overrides: object) -> SplitConfig:
-    """The split's defaults (demo: 2 scenes, seed 0, scale 0.5), with ``overrides`` applied."""
-    values: dict[str, object] = {"split": split, "scenes": DEFAULT_SCENES[split], "seed": DEFAULT_SEED[split]}
+    """The split's defaults (demo: 2 scenes of 20 s, seed 0, scale 0.5), with ``overrides`` applied."""
+    values: dict[str, object] = {
+        "split": split,
+        "scenes": DEFAULT_SCENES[split],
+        "seed": DEFAULT_SEED[split],
+        "seconds": SPLIT_SECONDS[split],
+    }
     values.update({k: v for k, v in overrides.items() if v is not None})
     return SplitConfig(**values)  # type: ignore[arg-type]
 
