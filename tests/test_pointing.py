@@ -11,12 +11,15 @@ import pytest
 from model.data.geometry import BevGrid
 from model.eval.pointing import (
     MappedQuestion,
+    PointingScores,
+    best_method,
     map_correlation,
     pointing_hit,
     pointing_scores,
     random_hit_rate,
     sector_mass_ratio,
 )
+from model.lm.attribution import MapMethod
 
 GRID = BevGrid(rows=10, cols=10)  # 10.24 m cells over ±51.2 m
 
@@ -85,3 +88,30 @@ def test_scores_pair_opposite_views_once_and_count_yes_questions_only():
     assert len(scores.opposite_correlations) == 2  # one front/back pair per frame
     assert scores.opposite_correlations[1] == pytest.approx(1.0)  # the prior is the same map both ways
     assert len(scores.mass_ratios) == 4
+
+
+def _rates(hits: int, chance: float, n: int = 10) -> PointingScores:
+    return PointingScores(
+        hits=tuple(i < hits for i in range(n)),
+        random_hits=(chance,) * n,
+        hit_units=tuple(f"frame-{i}" for i in range(n)),
+        mass_ratios=(),
+        opposite_correlations=(),
+        tolerance_m=4.0,
+    )
+
+
+def test_the_default_method_must_point_better_than_a_random_cell():
+    below = {
+        MapMethod.MEAN: _rates(0, 0.2),
+        MapMethod.TAM: _rates(1, 0.2),
+        MapMethod.ROLLOUT: _rates(2, 0.25),
+    }
+    # TAM and rollout beat mean attention but not chance: no evidence for either, so mean attention.
+    assert best_method({"distilled": below}) is MapMethod.MEAN
+    above = {**below, MapMethod.RELEVANCY: _rates(5, 0.2), MapMethod.TAM: _rates(7, 0.2)}
+    assert best_method({"distilled": above, "baseline": below}) is MapMethod.TAM  # the judge decides
+    assert best_method({"baseline": above}) is MapMethod.TAM  # no judge: the first model scored
+    tie = {MapMethod.ROLLOUT: _rates(5, 0.2), MapMethod.RELEVANCY: _rates(5, 0.2)}
+    assert best_method({"distilled": tie}) is min(tie, key=list(MapMethod).index)
+    assert best_method({}) is MapMethod.MEAN

@@ -145,6 +145,13 @@ class ExistenceQuestion:
     answer: bool
 
 
+def answered_correctly(
+    predicted: Sequence[bool | None], questions: Sequence[ExistenceQuestion]
+) -> list[bool]:
+    """Per question, whether the parsed answer is its truth; an unparsed answer (None) is wrong."""
+    return [p == q.answer for p, q in zip(predicted, questions, strict=True)]
+
+
 @dataclass(frozen=True)
 class ExistenceSet:
     questions: tuple[ExistenceQuestion, ...]

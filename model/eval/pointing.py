@@ -5,7 +5,7 @@ For an existence question ("Are there cars to the front left of the ego car?") e
 (``attribution.MapMethod``) of the model's answer is scored, carried back from the LLM's token grid to
 the BEV grid (``TokenDownsampler.carry_back``), against the annotations the question's truth is
 computed from (``existence.matching_objects``: its class, status and view sector). The method that
-points best is the viewer's default (:func:`best_method`).
+points best, if better than a random cell of the asked sector, is the default (:func:`best_method`).
 
 - **Pointing game** (Zhang et al., "Top-down Neural Attention by Excitation Backprop"; TorchRay's
   ``pointing_game`` is the reference): on the questions whose true answer is Yes, a hit is when the
@@ -143,11 +143,14 @@ def pointing_scores(
 
 
 def best_method(scores: dict[str, dict[MapMethod, PointingScores]], judge: str = "distilled") -> MapMethod:
-    """The map method with the highest pointing hit rate for ``judge`` (else the first model scored);
-    ties and unmeasured rates keep ``MapMethod``'s order, so mean attention wins when nothing points."""
+    """The map method with the highest pointing hit rate for ``judge`` (else the first model scored)
+    among those whose rate is above a random cell of the asked sector; mean attention when none is.
+
+    A method that points no better than chance is no evidence for itself, and mean attention comes
+    with the answer at no extra cost. Ties keep ``MapMethod``'s order."""
     by_method = scores.get(judge) or next(iter(scores.values()), {})
-    rated = [(m, by_method[m].hit_rate) for m in MapMethod if m in by_method]
-    rated = [(m, r) for m, r in rated if math.isfinite(r)]
-    if not rated:
+    rated = [(m, by_method[m]) for m in MapMethod if m in by_method]
+    above = [(m, s.hit_rate) for m, s in rated if math.isfinite(s.hit_rate) and s.hit_rate > s.random_rate]
+    if not above:
         return MapMethod.MEAN
-    return max(rated, key=lambda mr: mr[1])[0]  # max keeps the first of equal rates
+    return max(above, key=lambda mr: mr[1])[0]  # max keeps the first of equal rates

@@ -64,6 +64,7 @@ from model.eval.ego3d_eval import ego3d_scores
 from model.eval.existence import (
     ExistenceQuestion,
     ExistenceSet,
+    answered_correctly,
     collect_existence_questions,
     matching_objects,
 )
@@ -372,17 +373,19 @@ def existence_maps(
     methods on every question was about an hour a model on this 2-core machine."""
     queries = existence_queries(questions, caps.yes_no_tokens)
     listed = {n: {m: [by[q] for q in queries] for m, by in f.maps.items()} for n, f in found.items()}
-    default = best_method(
-        {n: pointing_by_method(questions, models[n].bev_grid, by, data) for n, by in listed.items()}
-    )
+    pointing = {n: pointing_by_method(questions, models[n].bev_grid, by, data) for n, by in listed.items()}
+    default = best_method(pointing)
     out: dict[str, ExistenceMaps] = {}
     for name, f in found.items():
         start = time.perf_counter()
-        parsed = parsed_answers(books[name].answers(queries))
-        correct = [q for q, p, e in zip(queries, parsed, questions, strict=True) if p == e.answer]
+        right = answered_correctly(parsed_answers(books[name].answers(queries)), questions)
+        correct = [q for q, ok in zip(queries, right, strict=True) if ok]
         scored = map_faithfulness(models[name], store, f, default, correct)
         out[name] = ExistenceMaps(
-            models[name].bev_grid, listed[name], {default: [scored.get(q, math.nan) for q in queries]}
+            models[name].bev_grid,
+            listed[name],
+            {default: [scored.get(q, math.nan) for q in queries]},
+            pointing[name],
         )
         progress.timed(
             f"faithfulness {name} ({default.value} maps of {len(scored)} correct answers)",
@@ -438,7 +441,7 @@ def pointing_section(qa: QaResult, existence: ExistenceSection, data: EvalData) 
             continue
         found = qa.existence_maps[name]
         correct = existence.correct.get(name, [False] * len(questions))
-        scores[name] = pointing_by_method(questions, found.grid, found.maps, data)
+        scores[name] = found.pointing
         faithful[name] = {}
         for method, scored in found.faithfulness.items():
             kept = [f for f, ok in zip(scored, correct, strict=True) if ok and math.isfinite(f)]
@@ -540,7 +543,7 @@ def existence_section(qa: QaResult, caps: Caps) -> ExistenceSection:
 
     def score(name: str, predicted: Sequence[bool | None]) -> None:
         reports[name] = existence_report(classes, predicted, truth)
-        correct[name] = [p == t for p, t in zip(predicted, truth, strict=True)]  # unparsed (None): wrong
+        correct[name] = answered_correctly(predicted, questions)
 
     for baseline, predicted in qa.baselines.items():
         score(baseline.value, predicted)

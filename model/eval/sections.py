@@ -76,6 +76,7 @@ class ExistenceMaps:
     grid: BevGrid  # the maps' grid (the model's BEV grid)
     maps: dict[MapMethod, list[np.ndarray]]  # (rows, cols) per question
     faithfulness: dict[MapMethod, list[float]]  # knock-out score per question (NaN: empty answer)
+    pointing: dict[MapMethod, PointingScores]  # each method's pointing game on these maps
 
 
 @dataclass(frozen=True, eq=False)
