@@ -94,6 +94,13 @@ def _additions(config: dict) -> list[str]:
             f"- per-pixel depth ({encoder['depth_bins']} bins) and class on the finest image features, "
             f"supervised by the LiDAR points (weight {config['detect']['depth_weight']:g}){how}"
         )
+    augment = config.get("detect", {}).get("augment")
+    if augment is not None:
+        out.append(
+            "- detect: BEV data augmentation, each sample encoded in its ego frame rotated by up to "
+            f"±{augment['rotate_deg']:g}° and mirrored front/back and left/right "
+            f"(p = {augment['flip_x_prob']:g}, {augment['flip_y_prob']:g}), its boxes moved with it"
+        )
     z = encoder["grid"].get("z_range")
     if z is not None and list(z) != [-5.0, 3.0]:
         out.append(

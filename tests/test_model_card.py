@@ -70,3 +70,20 @@ def test_optional_records_come_and_go_with_their_files(tmp_path):
     assert "| probe | 75.0 % | 0.100 | [-3.0, +7.0] | 97.0 % |" in card and "Sees: **False**" in card
     assert "| detect | 140 | 10 min | 0.012 | 0.030 |  |" in card
     assert "![learning curve]" not in card  # no PNG beside it: no broken image link
+
+
+def test_bev_augmentation_is_named_beside_the_paper(tmp_path):
+    card_dir = tmp_path / "distilled"
+    card_dir.mkdir()
+    saved = json.loads((_distilled() / "config.json").read_text(encoding="utf-8"))
+    assert "BEV data augmentation" not in model_card_of(saved, card_dir)
+    saved["config"]["detect"]["augment"] = {"rotate_deg": 22.5, "flip_x_prob": 0.5, "flip_y_prob": 0.5}
+    assert (
+        "- detect: BEV data augmentation, each sample encoded in its ego frame rotated by up to ±22.5° and "
+        "mirrored front/back and left/right (p = 0.5, 0.5), its boxes moved with it"
+    ) in model_card_of(saved, card_dir)
+
+
+def model_card_of(saved: dict, card_dir) -> str:
+    (card_dir / "config.json").write_text(json.dumps(saved))
+    return model_card(card_dir)
