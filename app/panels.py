@@ -1052,7 +1052,8 @@ class TabUi:
             views = [compare.baseline, compare.distilled]
         else:
             view = session.heatmap(with_faithfulness=False)
-            assert view is not None
+            if view is None:  # the sample changed since the check above; its own refresh follows
+                return
             self._show_map(
                 view,
                 f"{view.model_name}: {view.method.value}"

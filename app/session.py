@@ -736,11 +736,27 @@ class Session:
         with_faithfulness: bool = True,
     ) -> HeatmapView | None:
         """Where ``model_name`` (default: the chosen model, distilled for both) looked for the latest
-        answer on this sample, or None when nothing was asked here. Blocks while the worker computes
-        rollout / relevancy / faithfulness the first time; cached per turn after that."""
+        answer on this sample, or None when nothing was asked here or ``model_name`` did not answer
+        that turn (a refresh started for an earlier turn, overtaken by a newer one). Blocks while the
+        worker computes rollout / relevancy / faithfulness the first time; cached per turn after that."""
         record = self._current_record()
         if record is None:
             return None
+        if model_name is not None and model_name not in (a.model_name for a in record.result.answers):
+            return None
+        return self._heatmap(record, model_name, method, token, layers, with_faithfulness)
+
+    def _heatmap(
+        self,
+        record: _TurnRecord,
+        model_name: str | None,
+        method: MapMethod | None,
+        token: int | None | str,
+        layers: tuple[int, int] | None,
+        with_faithfulness: bool,
+    ) -> HeatmapView:
+        """:meth:`heatmap` of one turn: the views of one refresh read the same turn, though a newer
+        answer may replace the current one meanwhile."""
         method = self.method if method is None else method
         token = self.token if token == "selected" else token
         first, last = self.layers if layers is None else layers
@@ -787,11 +803,13 @@ class Session:
     def compare(self, with_faithfulness: bool = True) -> CompareView | None:
         """Both models' maps for the latest two-model answer on this sample, and their difference."""
         record = self._current_record()
-        if record is None or len(record.result.answers) < 2:
+        return None if record is None else self._compare(record, with_faithfulness)
+
+    def _compare(self, record: _TurnRecord, with_faithfulness: bool) -> CompareView | None:
+        if len(record.result.answers) < 2:
             return None
-        base = self.heatmap(BASELINE, with_faithfulness=with_faithfulness)
-        dist = self.heatmap(DISTILLED, with_faithfulness=with_faithfulness)
-        assert base is not None and dist is not None
+        base = self._heatmap(record, BASELINE, None, "selected", None, with_faithfulness)
+        dist = self._heatmap(record, DISTILLED, None, "selected", None, with_faithfulness)
         diff = difference_map(dist.bev_map, base.bev_map)
         return CompareView(base, dist, diff, shared_scale(base.bev_map, dist.bev_map), symmetric_scale(diff))
 
@@ -801,7 +819,7 @@ class Session:
         if record is None:
             return None
         if len(record.result.answers) >= 2:
-            view = self.compare(with_faithfulness=False)
+            view = self._compare(record, with_faithfulness=False)
             assert view is not None
             if self.ground is GroundMap.DIFFERENCE:
                 return DisplayMap(
@@ -809,8 +827,7 @@ class Session:
                 )
             chosen = view.baseline if self.ground is GroundMap.BASELINE else view.distilled
             return DisplayMap(chosen.bev_map, chosen.grid, view.scale, TURBO, chosen.model_name)
-        single = self.heatmap(with_faithfulness=False)
-        assert single is not None
+        single = self._heatmap(record, None, None, "selected", None, with_faithfulness=False)
         return DisplayMap(single.bev_map, single.grid, ColorScale(0.0, 1.0), TURBO, single.model_name)
 
     def _attribution(

@@ -346,6 +346,27 @@ def test_compare_both_and_difference_map(backend, split):
     assert len(tokens) == min(len(a.qa.answer.tokens) for a in result.answers)
 
 
+def test_a_refresh_overtaken_by_a_newer_answer_keeps_to_its_turn(backend, split, monkeypatch):
+    """A map refresh for a two-model answer still running when a one-model answer on the same key frame
+    arrives (a tab asks again at once, or switches frames) draws both maps of the turn it began with,
+    and a request for a model the newer turn lacks is None, not an error."""
+    session = backend.new_session()
+    session.open_scene(split.scene_names[0])
+    session.set_model_choice("both")
+    assert session.ask(SHORT_Q).ok
+    session.set_model_choice(BASELINE)
+    assert session.ask(SHORT_Q).ok
+    both, newer = session._records[-2], session._records[-1]
+    assert len(both.result.answers) == 2 and len(newer.result.answers) == 1
+    # The refresh reads the current turn once; every later read would find the newer one.
+    reads = iter([both])
+    monkeypatch.setattr(session, "_current_record", lambda: next(reads, newer))
+    view = session.compare(with_faithfulness=False)
+    assert view is not None and (view.baseline.model_name, view.distilled.model_name) == (BASELINE, DISTILLED)
+    assert session.heatmap(DISTILLED, with_faithfulness=False) is None
+    assert session.heatmap(BASELINE, with_faithfulness=False).model_name == BASELINE
+
+
 def test_export_report_parses_and_embeds_images(backend, split):
     session = backend.new_session()
     session.open_scene(split.scene_names[0])
