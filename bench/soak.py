@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import signal
@@ -207,12 +208,16 @@ def percentile(values: list[float], q: int) -> float:
     return statistics.quantiles(values, n=100, method="inclusive")[q - 1]
 
 
-def windows(outcomes: list[Outcome], window_s: float) -> list[dict]:
+def windows(outcomes: list[Outcome], window_s: float, run_s: float) -> list[dict]:
+    """Latency per window of the ``run_s`` the clients asked for; the questions still in flight at the
+    end, answered after it, count in the last window (alone they would make a window of a few
+    answers that the last/first ratio would read)."""
     out = []
-    last = max((o.finished_s for o in outcomes), default=0.0)
-    start = 0.0
-    while start <= last:
-        inside = [o.seconds for o in outcomes if o.answered and start <= o.finished_s < start + window_s]
+    count = max(1, math.ceil(run_s / window_s - 1e-9))
+    for k in range(count):
+        start = k * window_s
+        end = math.inf if k == count - 1 else start + window_s
+        inside = [o.seconds for o in outcomes if o.answered and start <= o.finished_s < end]
         out.append(
             {
                 "from_min": round(start / 60, 2),
@@ -222,7 +227,6 @@ def windows(outcomes: list[Outcome], window_s: float) -> list[dict]:
                 "p95_s": round(percentile(inside, 95), 2) if inside else None,
             }
         )
-        start += window_s
     return out
 
 
@@ -286,7 +290,7 @@ def main() -> None:
     # Warm-up: --warmup-minutes, or until the last cache said it is full where that was later.
     warmup_end_s = max([args.warmup_minutes * 60, *caches.at_s.values()])
     warm = [mb for t, mb in rss if t >= warmup_end_s] or [rss[-1][1]]
-    per_window = windows(outcomes, args.window_minutes * 60)
+    per_window = windows(outcomes, args.window_minutes * 60, args.minutes * 60)
     p95s = [w["p95_s"] for w in per_window if w["p95_s"] is not None]
     lost = sum(not o.answered and not o.busy for o in outcomes) + len(errors)
     swapped = sum(o.swapped for o in outcomes)
