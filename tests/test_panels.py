@@ -92,10 +92,10 @@ def test_both_models_show_side_by_side_maps_and_difference(ui):
     ui.question.value = "What is behind the ego car?"
     ui.ask_button.value = True
     wait_for(lambda: "**baseline:**" in ui.conversation.content and not ui.ask_button.disabled)
-    wait_for(lambda: ui.ground_dropdown.visible)  # the last widget the refresh writes
+    # The refresh writes the maps, then the ground choice, then the faithfulness lines (one per model).
+    wait_for(lambda: ui.ground_dropdown.visible and ui.faithfulness.content.count(MAP_EXPLAINS) >= 2)
     assert ui.map_image.visible and "distilled − baseline" in ui.map_image.label
     assert ui.map_image.image.shape[1] > 2 * BEV_IMAGE_PX  # two maps side by side
-    assert ui.faithfulness.content.count(MAP_EXPLAINS) >= 2  # one line per model
     # Enlarged: the same card, each map drawn ENLARGED_PX a side, the difference's bar included.
     ui.enlarge_button.value = True
     large = ui.enlarged.image.image
