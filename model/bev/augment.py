@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from model.bev.inputs import CameraBatch
+from model.data.geometry import make_transform, rot_z, transform_points
 from model.data.sample import Box3D
 
 
@@ -45,26 +46,18 @@ class BevAugmentConfig:
 def random_ego_transform(config: BevAugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """(4, 4) ``T_aug_from_ego``: a rotation about z, then the drawn mirrors; z is kept."""
     theta = math.radians(rng.uniform(-config.rotate_deg, config.rotate_deg))
-    c, s = math.cos(theta), math.sin(theta)
-    flip = np.diag(
-        [
-            -1.0 if rng.random() < config.flip_x_prob else 1.0,
-            -1.0 if rng.random() < config.flip_y_prob else 1.0,
-        ]
-    )
-    T = np.eye(4)
-    T[:2, :2] = flip @ np.array([[c, -s], [s, c]])
-    return T
+    flip_x, flip_y = rng.random() < config.flip_x_prob, rng.random() < config.flip_y_prob
+    mirror = np.diag([-1.0 if flip_x else 1.0, -1.0 if flip_y else 1.0, 1.0])
+    return make_transform(mirror @ rot_z(theta), (0.0, 0.0, 0.0))
 
 
 def transform_box(box: Box3D, T_aug_from_ego: np.ndarray) -> Box3D:
     """``box`` in the augmented frame: centre and velocity moved, heading turned (and mirrored)."""
     A = T_aug_from_ego[:2, :2]
-    center = T_aug_from_ego[:3, :3] @ box.center_ego + T_aug_from_ego[:3, 3]
     heading = A @ np.array([math.cos(box.yaw_ego), math.sin(box.yaw_ego)])
     return dataclasses.replace(
         box,
-        center_ego=center,
+        center_ego=transform_points(T_aug_from_ego, box.center_ego[None])[0],
         yaw_ego=float(math.atan2(heading[1], heading[0])),
         velocity_ego=A @ np.asarray(box.velocity_ego, dtype=np.float64),  # NaN stays NaN
     )
