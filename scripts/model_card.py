@@ -94,6 +94,11 @@ def _additions(config: dict) -> list[str]:
             f"- per-pixel depth ({encoder['depth_bins']} bins) and class on the finest image features, "
             f"supervised by the LiDAR points (weight {config['detect']['depth_weight']:g}){how}"
         )
+    if encoder.get("forward_lift", False):
+        out.append(
+            "- the BEV queries start from a forward projection (Lift-Splat) of the finest image features "
+            "by the predicted depth, which the BEVFormer layers then refine (FB-BEV's forward half)"
+        )
     augment = config.get("detect", {}).get("augment")
     if augment is not None:
         out.append(

@@ -84,6 +84,15 @@ def test_bev_augmentation_is_named_beside_the_paper(tmp_path):
     ) in model_card_of(saved, card_dir)
 
 
+def test_the_forward_lift_is_named_beside_the_paper(tmp_path):
+    card_dir = tmp_path / "distilled"
+    card_dir.mkdir()
+    saved = json.loads((_distilled() / "config.json").read_text(encoding="utf-8"))
+    assert "Lift-Splat" not in model_card_of(saved, card_dir)
+    saved["config"]["model"]["encoder"]["forward_lift"] = True
+    assert "- the BEV queries start from a forward projection (Lift-Splat)" in model_card_of(saved, card_dir)
+
+
 def model_card_of(saved: dict, card_dir) -> str:
     (card_dir / "config.json").write_text(json.dumps(saved))
     return model_card(card_dir)

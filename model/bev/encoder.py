@@ -19,8 +19,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.bev.backbone import BackboneConfig, ImageBackbone
-from model.bev.depth import DepthHead, anchor_depth_weights
+from model.bev.depth import PIXEL_CLASSES, DepthHead, anchor_depth_weights
 from model.bev.inputs import CameraBatch
+from model.bev.lift import ForwardLift, frustum_cells
 from model.data.geometry import BevGrid
 from model.data.sample import CAMERA_NAMES
 
@@ -59,6 +60,9 @@ class BevEncoderConfig:
     # Scale each pillar point's sampled features by the predicted probability of its own depth
     # (``depth.anchor_depth_weights``); needs depth_bins > 0.
     depth_weighted_sca: bool = False
+    # Start the BEV queries from a forward projection (Lift-Splat) of the finest features by the predicted
+    # depth (``model.bev.lift``; FB-BEV's forward half); needs depth_bins > 0.
+    forward_lift: bool = False
 
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads:
@@ -70,8 +74,8 @@ class BevEncoderConfig:
                 f"backbone.fpn_channels={self.backbone.fpn_channels} must equal embed_dim={self.embed_dim}: "
                 "the cross-attention reads FPN features as values"
             )
-        if self.depth_bins < 0 or (self.depth_weighted_sca and self.depth_bins == 0):
-            raise ValueError("depth_bins must be >= 0, and > 0 for depth_weighted_sca")
+        if self.depth_bins < 0 or ((self.depth_weighted_sca or self.forward_lift) and self.depth_bins == 0):
+            raise ValueError("depth_bins must be >= 0, and > 0 for depth_weighted_sca and forward_lift")
         if not 0.0 <= self.depth_range[0] < self.depth_range[1]:
             raise ValueError(f"depth_range must be (near, far) with 0 <= near < far, got {self.depth_range}")
 
@@ -401,6 +405,9 @@ class BevEncoder(nn.Module):
         self.depth_head = (
             DepthHead(c, config.depth_bins, config.backbone.norm_groups) if config.depth_bins else None
         )
+        self.lift = (
+            ForwardLift(c, len(PIXEL_CLASSES), config.backbone.norm_groups) if config.forward_lift else None
+        )
         # Derived from the config, so not saved in checkpoints (persistent=False).
         self.register_buffer("pillars_ego", pillar_points_ego(grid, config.num_z_anchors), persistent=False)
         rr, cc = torch.meshgrid(torch.arange(grid.rows), torch.arange(grid.cols), indexing="ij")
@@ -456,8 +463,8 @@ class BevEncoder(nn.Module):
         ]  # per level (B, 6, C, h_l, w_l)
         ref_cam, visible = self.camera_reference_points(batch)
         depth_logits = anchor_weight = None
+        finest = image_features[0]  # (B, 6, C, h_0, w_0)
         if self.depth_head is not None:
-            finest = image_features[0]  # (B, 6, C, h_0, w_0)
             depth_logits = self.depth_head(finest.flatten(0, 1)).view(
                 b, finest.shape[1], -1, *finest.shape[-2:]
             )
@@ -468,6 +475,19 @@ class BevEncoder(nn.Module):
                 )  # (B, 6, Q, D)
         query_pos = self.positional_embedding()  # (Q, C)
         query = self.bev_queries[None].expand(b, -1, -1)  # (B, Q, C)
+        if self.lift is not None and depth_logits is not None:
+            bins = self.config.depth_bins
+            cells = frustum_cells(
+                batch.image_from_ego().to(query), batch.image_hw, tuple(finest.shape[-2:]),
+                self.config.depth_range, bins, grid,
+            )  # fmt: skip
+            query = query + self.lift(
+                finest,
+                depth_logits[:, :, :bins].softmax(2),
+                depth_logits[:, :, bins:].softmax(2),
+                cells,
+                grid,
+            )
         for layer in self.layers:
             query = layer(query, query_pos, history, self.ref_2d, values, ref_cam, visible, anchor_weight)
         return BevEncoderOutput(
