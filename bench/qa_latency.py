@@ -210,6 +210,11 @@ def main() -> None:
     assert llm.decode is not None
     out["packed_linears"] = llm.decode.packed_linears
     out["packed_added_mb"] = llm.decode.added_bytes / 1e6  # memory beside the fp32 weights
+    out["decode_path"] = (
+        "fused step (model.lm.packed.DecodeStep)"
+        if llm.decode.step is not None
+        else f"per-layer PackedLinear ({llm.decode.why_not_fused})"
+    )
 
     try:
         from model.bev.encoder import BevEncoder, BevEncoderConfig

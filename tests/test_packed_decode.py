@@ -15,16 +15,19 @@ from gguf import GGMLQuantizationType, GGUFWriter
 from gguf.quants import dequantize, quantize
 from transformers.modeling_gguf_pytorch_utils import LlamaTensorProcessor
 
-from model.lm.bevlm import BevLM, BevLmConfig
+from model.lm.bevlm import BEVLM_ATTENTION, AttentionCapture, BevLM, BevLmConfig, answer_cache
 from model.lm.gguf_blocks import q4_1_linears
 from model.lm.llm import HfDirSpec, SmolLM2Spec, TinySpec, build_tiny_tokenizer, load_llm
 from model.lm.packed import (
     DECODE_MAX_TOKENS,
+    FUSED_LINEARS,
     GROUP_SIZE,
     HEAD_CANDIDATES,
     DecodeHead,
+    DecodeStep,
     Int4Groups,
     PackedLinear,
+    PackedMatrix,
     pack_for_decode,
 )
 from model.lm.projector import ProjectorConfig
@@ -157,6 +160,31 @@ def test_decode_head_falls_back_to_fp32_when_the_bound_cannot_decide():
 # A tiny model, packed and not
 
 
+def kernel_weights(matrix: PackedMatrix, sizes: list[int]) -> list[torch.Tensor]:
+    """The (N, K) weights the kernel computes with (bf16 scales and zeros), split into the stacked parts."""
+    K = matrix.packed.shape[1] * 2
+    weights_t = torch.ops.aten._weight_int4pack_mm_for_cpu(
+        torch.eye(K), matrix.packed, GROUP_SIZE, matrix.scales_and_zeros.float()
+    )  # (K, N)
+    return list(weights_t.t().split(sizes))
+
+
+def step_weights(step: DecodeStep, model) -> dict[str, torch.Tensor]:
+    """Module name -> the weight the fused step decodes with, for every linear it holds."""
+    out = {}
+    for i, (layer, module) in enumerate(zip(step.layers, model.model.layers, strict=True)):
+        for matrix, names in (
+            (layer.qkv, FUSED_LINEARS[:3]),
+            (layer.o, FUSED_LINEARS[3:4]),
+            (layer.gate_up, FUSED_LINEARS[4:6]),
+            (layer.down, FUSED_LINEARS[6:]),
+        ):
+            sizes = [module.get_submodule(n).out_features for n in names]
+            for name, weight in zip(names, kernel_weights(matrix, sizes), strict=True):
+                out[f"model.layers.{i}.{name}"] = weight
+    return out
+
+
 @pytest.fixture(scope="module")
 def tiny_pair() -> tuple[BevLM, BevLM]:
     """(packed, fp32) BevLMs on the same tiny LLM weights and the same projector."""
@@ -164,22 +192,17 @@ def tiny_pair() -> tuple[BevLM, BevLM]:
     assert packed.content_hash == fp32.content_hash and packed.name == fp32.name
     assert packed.decode is not None and fp32.decode is None
     assert packed.decode.packed_linears == 2 * 7 and packed.decode.source == "quantized"
+    assert packed.decode.step is not None  # a Llama: the fused step decodes
     config = BevLmConfig(bev_channels=C, bev_hw=BEV_HW, projector=ProjectorConfig(token_grid=GRID))
     torch.manual_seed(0)
     model_packed = BevLM(None, packed, config)
     torch.manual_seed(0)
     model_fp32 = BevLM(None, fp32, config)
-    # The tiny model's weights are not 4-bit values: give the fp32 model the packed form's weights, so
-    # that the two differ by the kernel alone (bf16 activations and scales), as SmolLM2's do.
-    for name, module in packed.model.named_modules():
-        if isinstance(module, PackedLinear):
-            K, N = module.in_features, module.out_features
-            weights_t = torch.ops.aten._weight_int4pack_mm_for_cpu(
-                torch.eye(K), module.packed, GROUP_SIZE, module.scales_and_zeros.float()
-            )
-            module.weight.copy_(weights_t.t())
-            fp32.model.get_submodule(name).weight.copy_(weights_t.t())
-            assert module.weight.shape == (N, K)
+    # The tiny model's weights are not 4-bit values: give both models' dense weights the packed form's,
+    # so that the two differ by the kernel alone (bf16 activations and scales), as SmolLM2's do.
+    for name, weight in step_weights(packed.decode.step, packed.model).items():
+        packed.model.get_submodule(name).weight.copy_(weight)
+        fp32.model.get_submodule(name).weight.copy_(weight)
     return model_packed, model_fp32
 
 
@@ -208,11 +231,65 @@ def test_tiny_decode_logits_close_and_greedy_tokens_and_attention_equal(tiny_pai
         assert a.token_ids == b.token_ids
         torch.testing.assert_close(a.attention, b.attention, rtol=0, atol=2e-2)
         assert a.logprob == pytest.approx(b.logprob, abs=0.05 * len(a.token_ids))
-    # Logits of a call short enough for the packed kernel, against fp32.
-    ids = torch.tensor([packed.prefix_ids[: DECODE_MAX_TOKENS // 2]])
+    # One fused step's logits against the fp32 model's on the same prompt cache.
+    step = packed._decode_step
+    ids = torch.tensor([packed.question_ids(QUESTIONS[0])])
     with torch.no_grad():
-        logits_a, logits_b = packed.llm(input_ids=ids).logits[0], fp32.llm(input_ids=ids).logits[0]
+        cache_a, cache_b = answer_cache(packed.llm.config, 4), answer_cache(fp32.llm.config, 4)
+        packed.llm.model(input_ids=ids, cache=cache_a, use_cache=True)
+        fp32.llm.model(input_ids=ids, cache=cache_b, use_cache=True)
+        x = packed.llm.get_input_embeddings()(torch.tensor([[7]]))
+        position = ids.shape[1]
+        hidden_a, _ = step(x[0], position, cache_a)
+        logits_a = packed.llm.lm_head(hidden_a)[0]
+        position_ids = torch.tensor([[position]])
+        logits_b = fp32.llm(inputs_embeds=x, position_ids=position_ids, cache=cache_b).logits[0, -1]
     assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
+    assert int(logits_a.argmax()) == int(logits_b.argmax())
+
+
+def test_fused_step_computes_what_the_per_layer_packed_path_computes():
+    """The fused step (q/k/v and gate/up stacked, HF's modules bypassed) against the PackedLinear path on
+    the same 4-bit weights: the same hidden state and the same attention rows, bit for bit."""
+    fused, per_layer = load_llm(TinySpec()), load_llm(TinySpec())
+    decode_fused = pack_for_decode(fused.model)
+    decode_per_layer = pack_for_decode(per_layer.model, fused=False)
+    assert decode_fused.step is not None and decode_per_layer.step is None
+    assert decode_per_layer.why_not_fused == "not asked for (fused=False)"
+    assert decode_fused.bytes_per_token == decode_per_layer.bytes_per_token
+    assert isinstance(per_layer.model.get_submodule("model.layers.0.mlp.up_proj"), PackedLinear)
+    assert isinstance(fused.model.get_submodule("model.layers.0.mlp.up_proj"), torch.nn.Linear)
+    per_layer.model.set_attn_implementation(BEVLM_ATTENTION)  # BevLM's: sdpa with the attention capture
+    config = fused.model.config
+    ids = torch.tensor([[5, 17, 33, 40, 41, 42, 43, 44, 45, 46, 47, 48]])  # more than DECODE_MAX_TOKENS
+    with torch.no_grad():
+        cache_a, cache_b = answer_cache(config, 8), answer_cache(config, 8)
+        fused.model.model(input_ids=ids, cache=cache_a, use_cache=True)
+        per_layer.model.model(input_ids=ids, cache=cache_b, use_cache=True)
+        for position, token in enumerate((7, 99, 3), start=ids.shape[1]):
+            x = fused.model.get_input_embeddings()(torch.tensor([[token]]))
+            hidden, rows = decode_fused.step(x[0], position, cache_a, slice(2, 9))
+            capture = AttentionCapture(config.num_hidden_layers, slice(2, 9))
+            reference = per_layer.model.model(
+                inputs_embeds=x,
+                position_ids=torch.tensor([[position]]),
+                cache=cache_b,
+                use_cache=True,
+                bev_capture=capture,
+            )
+            torch.testing.assert_close(hidden, reference.last_hidden_state[0], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(torch.stack(rows, 1), capture.stacked(), rtol=1e-5, atol=1e-6)
+
+
+def test_a_model_the_fused_step_does_not_know_decodes_per_layer():
+    llm = load_llm(TinySpec())
+    llm.model.config.hidden_act = "gelu"  # the fused step computes SiLU gating only
+    decode = pack_for_decode(llm.model)
+    assert decode.step is None and "activation 'gelu'" in decode.why_not_fused
+    assert decode.packed_linears == 14
+    assert isinstance(llm.model.get_submodule("model.layers.1.self_attn.q_proj"), PackedLinear)
+    with pytest.raises(ValueError, match="no fused decode step"):
+        DecodeStep(llm.model, {})
 
 
 def test_tiny_scores_and_gradients_run_on_the_dense_weights(tiny_pair):
@@ -249,14 +326,24 @@ def test_hf_directory_in_bf16_is_quantized_at_load(tmp_path):
     assert packed.decode.packed_linears == 14 and packed.content_hash == fp32.content_hash
     # The packed model decodes what it holds, the 4-bit rounding of each weight (within half a step,
     # see above): an fp32 model given those rounded weights answers alike, up to bf16.
-    for name, module in fp32.model.named_modules():
-        if isinstance(packed.model.get_submodule(name), PackedLinear):
-            module.weight.copy_(Int4Groups.quantize(module.weight).dequantize())
+    assert packed.decode.step is not None
+    for name, weight in step_weights(packed.decode.step, packed.model).items():
+        module = fp32.model.get_submodule(name)
+        assert (weight - Int4Groups.quantize(module.weight).dequantize()).abs().max() < 0.01
+        module.weight.copy_(weight)
+        packed.model.get_submodule(name).weight.copy_(weight)  # the prompt pass too: only the kernel differs
+    config = fp32.model.config
     ids = torch.tensor([[5, 17, 33]])
     with torch.no_grad():
-        logits_a, logits_b = packed.model(input_ids=ids).logits[0], fp32.model(input_ids=ids).logits[0]
+        cache_a, cache_b = answer_cache(config, 4), answer_cache(config, 4)
+        packed.model.model(input_ids=ids, cache=cache_a, use_cache=True)
+        fp32.model.model(input_ids=ids, cache=cache_b, use_cache=True)
+        x = fp32.model.get_input_embeddings()(torch.tensor([[9]]))
+        hidden_a, _ = packed.decode.step(x[0], 3, cache_a)
+        logits_a = packed.model.lm_head(hidden_a)[0]
+        logits_b = fp32.model(inputs_embeds=x, position_ids=torch.tensor([[3]]), cache=cache_b).logits[0, -1]
     assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
-    assert torch.equal(logits_a.argmax(-1), logits_b.argmax(-1))
+    assert int(logits_a.argmax()) == int(logits_b.argmax())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,6 +399,7 @@ def test_smollm2_packed_from_the_gguf_integers_against_fp32():
     packed, fp32 = load_llm(SmolLM2Spec(packed=True)), load_llm(SmolLM2Spec())
     assert packed.decode is not None and packed.decode.source == "gguf"
     assert packed.decode.packed_linears == 30 * 7 and packed.decode.dense_linears == 0
+    assert packed.decode.step is not None  # SmolLM2 is a Llama: the fused step decodes it
     config = BevLmConfig(bev_channels=32, bev_hw=(10, 10), projector=ProjectorConfig(token_grid=(10, 10)))
     torch.manual_seed(0)
     model_packed = BevLM(None, packed, config)

@@ -286,6 +286,7 @@ class BevLM(nn.Module):
         self.llm = llm.model
         self.tokenizer = llm.tokenizer
         self._decode_head = llm.decode.head if llm.decode is not None else None
+        self._decode_step = llm.decode.step if llm.decode is not None else None
         self.llm.requires_grad_(False)
         self.llm.eval()
         if self.llm.config._attn_implementation != BEVLM_ATTENTION:  # sdpa plus capture, see above
@@ -620,16 +621,22 @@ class BevLM(nn.Module):
         logprob = 0.0
         rows: list[torch.Tensor] = []
         finished = False
+        step = self._decode_step
         for _ in range(max_new_tokens):
             capture = AttentionCapture(self.num_layers, self.bev_slice) if capture_attention else None
-            positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]
-            hidden = self.llm.model(
-                inputs_embeds=embeds,
-                position_ids=positions,
-                cache=cache,
-                use_cache=True,
-                bev_capture=capture,
-            ).last_hidden_state[:, -1]  # (1, hidden)
+            if step is not None and embeds.shape[1] == 1:  # one token: the fused 4-bit step
+                hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
+                if capture is not None:
+                    capture.rows = rows_by_layer
+            else:
+                positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]
+                hidden = self.llm.model(
+                    inputs_embeds=embeds,
+                    position_ids=positions,
+                    cache=cache,
+                    use_cache=True,
+                    bev_capture=capture,
+                ).last_hidden_state[:, -1]  # (1, hidden)
             start += embeds.shape[1]
             masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
             if self._decode_head is not None:  # the packed path: the fp32 head's choice, read in bf16

@@ -21,6 +21,13 @@ while the fp32 matmul's barely does, so the packed form wins up to :data:`DECODE
 and loses beyond (one AVX2 core, SmolLM2's 210 linears: 23 vs 52 ms at 1 token, 80 vs 93 ms at 8,
 120 vs 108 ms at 12).
 
+A Llama-family model (Llama, Qwen2: SmolLM2 and the usual ``--llm DIR`` choices) decodes through
+:class:`DecodeStep` instead: the same arithmetic with q/k/v and gate/up stacked into one kernel call each
+(4 calls a layer, not 7) and without HF's per-module code around them, which cost as much as the kernel
+itself in a decoding step. Its linears then stay plain ``nn.Linear`` layers, so every call with more
+than one token (prefill, the question's tokens) runs on the dense weights. Other models keep the
+per-layer :class:`PackedLinear` path.
+
 The LM head is the largest single read of a step (SmolLM2: 49,152 x 576 fp32, 113 MB, 9.5 ms of a
 ~60 ms token on two cores). Its weights stay fp32 (SmolLM2's GGUF stores them, tied to the embeddings,
 as Q8_0, which the 4-bit form cannot hold), and a bf16 head's rounded logits alone flip greedy choices
@@ -33,7 +40,7 @@ Its greedy choice is therefore the fp32 head's.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -78,6 +85,15 @@ class Int4Groups:
         return (groups * self.scale[..., None] + self.minimum[..., None]).reshape(N, K)
 
     @staticmethod
+    def stacked(parts: Sequence[Int4Groups]) -> Int4Groups:
+        """Several weights with the same K as one (sum of N, K): the rows of each in turn."""
+        return Int4Groups(
+            q=torch.cat([p.q for p in parts]),
+            scale=torch.cat([p.scale for p in parts]),
+            minimum=torch.cat([p.minimum for p in parts]),
+        )
+
+    @staticmethod
     def quantize(weight: torch.Tensor) -> Int4Groups:
         """Asymmetric 4-bit groups of a dense (N, K) weight: each group's minimum and (max - min) / 15
         steps, the rounding Q4_1 uses. For weights that come without 4-bit integers of their own."""
@@ -102,6 +118,21 @@ def _wants_dense(x: torch.Tensor) -> bool:
     return tokens > DECODE_MAX_TOKENS or (torch.is_grad_enabled() and x.requires_grad)
 
 
+def _int4pack(groups: Int4Groups) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kernel's form of ``groups``: (N, K // 2) uint8 values and (K // 32, N, 2) bf16 scales and zeros."""
+    packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(groups.q.to(torch.int32), _INNER_K_TILES)
+    zero = groups.minimum + 8 * groups.scale  # the kernel subtracts 8 from q: w = (q - 8) s + z
+    scales_and_zeros = torch.stack([groups.scale.t(), zero.t()], dim=-1)  # (K // 32, N, 2)
+    return packed, scales_and_zeros.to(torch.bfloat16).contiguous()
+
+
+def _int4pack_mm(x: torch.Tensor, packed: torch.Tensor, scales_and_zeros: torch.Tensor) -> torch.Tensor:
+    """(M, K) float -> (M, N) bf16 through the kernel; the input goes to bf16 with contiguous rows, as
+    the kernel requires (one conversion does both)."""
+    flat = x.to(torch.bfloat16, memory_format=torch.contiguous_format)
+    return torch.ops.aten._weight_int4pack_mm_for_cpu(flat, packed, GROUP_SIZE, scales_and_zeros)
+
+
 class PackedLinear(nn.Module):
     """A frozen linear layer with its 4-bit groups packed beside the dense weight it came from."""
 
@@ -116,14 +147,10 @@ class PackedLinear(nn.Module):
         # The same Parameter objects: the state dict, the content hash and the dense path are unchanged.
         self.weight = dense.weight
         self.bias = dense.bias
-        packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(groups.q.to(torch.int32), _INNER_K_TILES)
-        zero = groups.minimum + 8 * groups.scale  # the kernel subtracts 8 from q: w = (q - 8) s + z
-        scales_and_zeros = torch.stack([groups.scale.t(), zero.t()], dim=-1)  # (K // 32, N, 2)
+        packed, scales_and_zeros = _int4pack(groups)
         # Not persistent: derived from the weight, so checkpoints and state dicts never carry them.
         self.register_buffer("packed", packed, persistent=False)  # (N, K // 2) uint8
-        self.register_buffer(
-            "scales_and_zeros", scales_and_zeros.to(torch.bfloat16).contiguous(), persistent=False
-        )
+        self.register_buffer("scales_and_zeros", scales_and_zeros, persistent=False)  # (K // 32, N, 2)
 
     @property
     def packed_bytes(self) -> int:
@@ -132,9 +159,7 @@ class PackedLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., K) -> (..., N)
         if _wants_dense(x):
             return F.linear(x, self.weight, self.bias)
-        # (tokens, K) bf16 with contiguous rows, as the kernel requires: one conversion does both.
-        flat = x.reshape(-1, self.in_features).to(torch.bfloat16, memory_format=torch.contiguous_format)
-        out = torch.ops.aten._weight_int4pack_mm_for_cpu(flat, self.packed, GROUP_SIZE, self.scales_and_zeros)
+        out = _int4pack_mm(x.reshape(-1, self.in_features), self.packed, self.scales_and_zeros)
         out = out.to(x.dtype).reshape(*x.shape[:-1], self.out_features)  # (..., N)
         return out if self.bias is None else out + self.bias
 
@@ -182,6 +207,168 @@ class DecodeHead:
         return approx
 
 
+# ---------------------------------------------------------------------------------------------
+# One decoding step, fused
+
+
+@dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
+class PackedMatrix:
+    """The linears that read the same input (q, k and v; gate and up), stacked along N in the kernel's
+    form: one kernel call instead of three or two."""
+
+    packed: torch.Tensor  # (N, K // 2) uint8
+    scales_and_zeros: torch.Tensor  # (K // 32, N, 2) bfloat16
+    bias: torch.Tensor | None  # (N,) float32, or None
+
+    @staticmethod
+    def of(linears: Sequence[nn.Linear], groups: Sequence[Int4Groups]) -> PackedMatrix:
+        packed, scales_and_zeros = _int4pack(Int4Groups.stacked(groups))
+        biases = [linear.bias for linear in linears]
+        if all(b is None for b in biases):
+            bias = None
+        else:
+            bias = torch.cat(  # a part without a bias adds zeros (Qwen2: q, k, v have one, o none)
+                [
+                    b.detach().float() if b is not None else torch.zeros(linear.out_features)
+                    for b, linear in zip(biases, linears, strict=True)
+                ]
+            )
+        return PackedMatrix(packed, scales_and_zeros, bias)
+
+    @property
+    def nbytes(self) -> int:
+        return self.packed.numel() + self.scales_and_zeros.numel() * self.scales_and_zeros.element_size()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:  # (1, K) -> (1, N) float32
+        out = _int4pack_mm(x, self.packed, self.scales_and_zeros).float()
+        return out if self.bias is None else out + self.bias
+
+
+@dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
+class _LayerWeights:
+    qkv: PackedMatrix  # (H + 2 KV) * head_dim rows: q, then k, then v
+    o: PackedMatrix
+    gate_up: PackedMatrix  # 2 * intermediate rows: gate, then up
+    down: PackedMatrix
+    input_norm: torch.Tensor  # (hidden,) RMSNorm weights
+    post_attention_norm: torch.Tensor
+    eps: float
+
+
+# The decoder-layer linears a fused step holds, as HF's Llama and Qwen2 name them.
+FUSED_LINEARS = (
+    "self_attn.q_proj",
+    "self_attn.k_proj",
+    "self_attn.v_proj",
+    "self_attn.o_proj",
+    "mlp.gate_proj",
+    "mlp.up_proj",
+    "mlp.down_proj",
+)
+FUSED_MODEL_TYPES = ("llama", "qwen2")
+
+
+def fused_step_problem(model: PreTrainedModel) -> str | None:
+    """Why :class:`DecodeStep` cannot decode ``model`` (None when it can). It computes what HF's Llama
+    and Qwen2 decoder layers compute: pre-norm RMSNorm, rotary q/k, full causal attention, SiLU-gated MLP."""
+    config = model.config
+    if config.model_type not in FUSED_MODEL_TYPES:
+        return f"model type {config.model_type!r} (the fused step knows {', '.join(FUSED_MODEL_TYPES)})"
+    if getattr(config, "hidden_act", None) != "silu":
+        return f"activation {config.hidden_act!r}, not silu"
+    if any(t != "full_attention" for t in getattr(config, "layer_types", None) or ()):
+        return "sliding-window layers"
+    for i, layer in enumerate(model.model.layers):
+        for name in FUSED_LINEARS:
+            linear = layer.get_submodule(name)
+            if not isinstance(linear, nn.Linear) or not packable(linear):
+                return f"layer {i} {name}: not a linear the kernel takes"
+    return None
+
+
+class DecodeStep:
+    """One token through a Llama-family decoder on its 4-bit weights, without HF's per-module code.
+
+    A decoding step is one query: it is bound by the weight reads (the kernel, 4 calls a layer with q/k/v
+    and gate/up stacked) and by the few hundred small tensor operations around them, whose dispatch
+    costs as much again in HF's modules (layer hooks, mask building, per-layer rotary, cache
+    bookkeeping, 7 kernel calls a layer). This step runs the same arithmetic as the per-layer
+    :class:`PackedLinear` path: the residual stream, the norms, the attention and the MLP's gating in
+    float32, the kernel's inputs and outputs in bf16. Its attention row over the keys is the softmax that
+    makes the output, so capturing it costs nothing extra. The answer's KV cache is HF's, written
+    through its layers' ``update``."""
+
+    def __init__(self, model: PreTrainedModel, groups: Mapping[str, Int4Groups]):
+        problem = fused_step_problem(model)
+        if problem is not None:
+            raise ValueError(f"no fused decode step: {problem}")
+        config = model.config
+        decoder = model.model
+        self.heads = int(config.num_attention_heads)
+        self.kv_heads = int(config.num_key_value_heads)
+        first = decoder.layers[0].self_attn
+        self.head_dim = int(first.head_dim)
+        self.scaling = float(first.scaling)
+        self.intermediate = int(config.intermediate_size)
+        self.rotary = decoder.rotary_emb
+        self.norm = decoder.norm
+        self.layers: list[_LayerWeights] = []
+        for i, layer in enumerate(decoder.layers):
+
+            def matrix(*names: str, layer=layer, i=i) -> PackedMatrix:
+                return PackedMatrix.of(
+                    [layer.get_submodule(n) for n in names], [groups[f"model.layers.{i}.{n}"] for n in names]
+                )
+
+            self.layers.append(
+                _LayerWeights(
+                    qkv=matrix("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj"),
+                    o=matrix("self_attn.o_proj"),
+                    gate_up=matrix("mlp.gate_proj", "mlp.up_proj"),
+                    down=matrix("mlp.down_proj"),
+                    input_norm=layer.input_layernorm.weight.detach(),
+                    post_attention_norm=layer.post_attention_layernorm.weight.detach(),
+                    eps=float(layer.input_layernorm.variance_epsilon),
+                )
+            )
+
+    @property
+    def nbytes(self) -> int:
+        return sum(m.nbytes for ly in self.layers for m in (ly.qkv, ly.o, ly.gate_up, ly.down))
+
+    def __call__(
+        self, x: torch.Tensor, position: int, cache, capture_keys: slice | None = None
+    ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """``x`` (1, hidden) float32, the input embedding of the token at ``position``; ``cache`` the
+        answer's KV cache, extended by this token. Returns the last hidden state (1, hidden), after the
+        final norm, and with ``capture_keys`` each layer's attention over those keys, (1, heads, len)."""
+        H, KV, D = self.heads, self.kv_heads, self.head_dim
+        hidden = x.shape[-1]
+        cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
+        cos, sin = cos[0], sin[0]
+        rows: list[torch.Tensor] | None = [] if capture_keys is not None else None
+        for layer, kv_layer in zip(self.layers, cache.layers, strict=True):
+            h = F.rms_norm(x, (hidden,), layer.input_norm, layer.eps)
+            qkv = layer.qkv(h)[0]  # ((H + 2 KV) D,)
+            qk = qkv[: (H + KV) * D].view(H + KV, D)
+            half = D // 2
+            qk = qk * cos + torch.cat((-qk[:, half:], qk[:, :half]), dim=-1) * sin  # rotary, q and k at once
+            q, k = qk[:H], qk[H:]
+            v = qkv[(H + KV) * D :].view(KV, D)
+            keys, values = kv_layer.update(k.view(1, KV, 1, D), v.view(1, KV, 1, D))  # (1, KV, L, D)
+            # Query heads grouped by the key head they share (GQA): the keys are never copied per head.
+            scores = (q.view(KV, H // KV, D) @ keys[0].transpose(1, 2)) * self.scaling  # (KV, H // KV, L)
+            weights = torch.softmax(scores, dim=-1)  # (KV, H // KV, L)
+            if rows is not None:
+                rows.append(weights.reshape(1, H, -1)[:, :, capture_keys])
+            attended = (weights @ values[0]).reshape(1, H * D)
+            x = x + layer.o(attended)
+            h = F.rms_norm(x, (hidden,), layer.post_attention_norm, layer.eps)
+            gate_up = layer.gate_up(h)
+            x = x + layer.down(F.silu(gate_up[:, : self.intermediate]) * gate_up[:, self.intermediate :])
+        return self.norm(x), rows
+
+
 @dataclass(frozen=True)
 class DecodeWeights:
     """What packing did to a model: how many layers, the bytes one decoded token reads, and the memory the
@@ -193,22 +380,30 @@ class DecodeWeights:
     added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros, bf16 head)
     source: str  # where the 4-bit values came from: "gguf" (the file's own integers) or "quantized"
     head: DecodeHead | None = field(default=None, compare=False)  # the greedy head
+    # The fused step that decodes a token (Llama-family models); None: the per-layer PackedLinear path.
+    step: DecodeStep | None = field(default=None, compare=False)
+    why_not_fused: str | None = None  # why there is no fused step, where there is none
 
 
-def pack_for_decode(model: PreTrainedModel, groups: Mapping[str, Int4Groups] | None = None) -> DecodeWeights:
-    """Swap ``model``'s decoder-layer linears for :class:`PackedLinear`, in place (the head stays).
+def pack_for_decode(
+    model: PreTrainedModel, groups: Mapping[str, Int4Groups] | None = None, fused: bool = True
+) -> DecodeWeights:
+    """The 4-bit decode path of ``model``: a :class:`DecodeStep` where its architecture allows and
+    ``fused``; otherwise its decoder-layer linears swapped for :class:`PackedLinear`, in place. The LM
+    head stays and is read through :class:`DecodeHead`.
 
     ``groups`` maps module names (``model.layers.0.self_attn.q_proj``) to the 4-bit values a quantized
     file stores; each must reproduce the layer's dense weight bit for bit (ValueError otherwise: the
-    file and the loaded weights disagree). Layers without an entry stay dense. With ``groups`` None
-    every packable layer is quantized from its own weight (:meth:`Int4Groups.quantize`)."""
+    file and the loaded weights disagree). Layers without an entry stay dense (no fused step then).
+    With ``groups`` None every packable layer is quantized from its own weight
+    (:meth:`Int4Groups.quantize`). The dense weights stay either way: prefill, scoring and gradients
+    use them."""
     linears = [
         (name, module)
         for name, module in model.named_modules()
         if isinstance(module, nn.Linear) and ".layers." in f".{name}"
     ]
-    packed = dense = 0
-    bytes_per_token = added = 0
+    sources: dict[str, Int4Groups] = {}
     for name, linear in linears:
         if groups is None:
             source = Int4Groups.quantize(linear.weight) if packable(linear) else None
@@ -216,21 +411,42 @@ def pack_for_decode(model: PreTrainedModel, groups: Mapping[str, Int4Groups] | N
             source = groups.get(name)
             if source is not None and not torch.equal(source.dequantize(), linear.weight.detach()):
                 raise ValueError(f"{name}: the file's 4-bit values do not reproduce the loaded weight")
-        if source is None:
+        if source is not None:
+            sources[name] = source
+    head = DecodeHead(model.get_output_embeddings().weight)
+    source_kind = "quantized" if groups is None else "gguf"
+    why_not = fused_step_problem(model) if fused else "not asked for (fused=False)"
+    if why_not is None and len(sources) < len(linears):
+        why_not = f"{len(linears) - len(sources)} decoder linears have no 4-bit form"
+    if why_not is None:
+        step = DecodeStep(model, sources)
+        return DecodeWeights(
+            packed_linears=len(sources),
+            dense_linears=0,
+            bytes_per_token=step.nbytes + head.bytes_per_token,
+            added_bytes=step.nbytes + head.added_bytes,
+            source=source_kind,
+            head=head,
+            step=step,
+        )
+    packed = dense = 0
+    bytes_per_token = added = 0
+    for name, linear in linears:
+        if name not in sources:
             dense += 1
             bytes_per_token += linear.weight.numel() * linear.weight.element_size()
             continue
-        module = PackedLinear(linear, source)
+        module = PackedLinear(linear, sources[name])
         model.set_submodule(name, module)
         packed += 1
         bytes_per_token += module.packed_bytes
         added += module.packed_bytes
-    head = DecodeHead(model.get_output_embeddings().weight)
     return DecodeWeights(
         packed_linears=packed,
         dense_linears=dense,
         bytes_per_token=bytes_per_token + head.bytes_per_token,
         added_bytes=added + head.added_bytes,
-        source="quantized" if groups is None else "gguf",
+        source=source_kind,
         head=head,
+        why_not_fused=why_not,
     )
