@@ -13,6 +13,7 @@ import pytest
 import torch
 from gguf import GGMLQuantizationType, GGUFWriter
 from gguf.quants import dequantize, quantize
+from transformers import PreTrainedModel, Qwen2Config, Qwen2ForCausalLM
 from transformers.modeling_gguf_pytorch_utils import LlamaTensorProcessor
 
 from model.lm.bevlm import BEVLM_ATTENTION, AttentionCapture, BevLM, BevLmConfig, answer_cache
@@ -248,29 +249,54 @@ def test_tiny_decode_logits_close_and_greedy_tokens_and_attention_equal(tiny_pai
     assert int(logits_a.argmax()) == int(logits_b.argmax())
 
 
-def test_fused_step_computes_what_the_per_layer_packed_path_computes():
+def tiny_llama() -> PreTrainedModel:
+    return load_llm(TinySpec()).model
+
+
+def tiny_qwen2() -> PreTrainedModel:
+    """A two-layer Qwen2 (the family of the usual ``--llm DIR`` choices): q, k and v carry biases."""
+    config = Qwen2Config(
+        vocab_size=128,
+        hidden_size=64,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        attn_implementation="sdpa",
+    )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = Qwen2ForCausalLM(config)
+        for layer in model.model.layers:  # HF starts them at zero: values, so the stacked bias shows
+            for name in FUSED_LINEARS[:3]:
+                layer.get_submodule(name).bias.data.normal_()
+    return model.eval().requires_grad_(False)
+
+
+@pytest.mark.parametrize("build", [tiny_llama, tiny_qwen2], ids=["llama", "qwen2"])
+def test_fused_step_computes_what_the_per_layer_packed_path_computes(build):
     """The fused step (q/k/v and gate/up stacked, HF's modules bypassed) against the PackedLinear path on
-    the same 4-bit weights: the same hidden state and the same attention rows, bit for bit."""
-    fused, per_layer = load_llm(TinySpec()), load_llm(TinySpec())
-    decode_fused = pack_for_decode(fused.model)
-    decode_per_layer = pack_for_decode(per_layer.model, fused=False)
+    the same 4-bit weights: the same hidden state and the same attention rows, to float32 rounding."""
+    fused, per_layer = build(), build()
+    decode_fused = pack_for_decode(fused)
+    decode_per_layer = pack_for_decode(per_layer, fused=False)
     assert decode_fused.step is not None and decode_per_layer.step is None
     assert decode_per_layer.why_not_fused == "not asked for (fused=False)"
     assert decode_fused.bytes_per_token == decode_per_layer.bytes_per_token
-    assert isinstance(per_layer.model.get_submodule("model.layers.0.mlp.up_proj"), PackedLinear)
-    assert isinstance(fused.model.get_submodule("model.layers.0.mlp.up_proj"), torch.nn.Linear)
-    per_layer.model.set_attn_implementation(BEVLM_ATTENTION)  # BevLM's: sdpa with the attention capture
-    config = fused.model.config
+    assert isinstance(per_layer.get_submodule("model.layers.0.mlp.up_proj"), PackedLinear)
+    assert isinstance(fused.get_submodule("model.layers.0.mlp.up_proj"), torch.nn.Linear)
+    per_layer.set_attn_implementation(BEVLM_ATTENTION)  # BevLM's: sdpa with the attention capture
+    config = fused.config
     ids = torch.tensor([[5, 17, 33, 40, 41, 42, 43, 44, 45, 46, 47, 48]])  # more than DECODE_MAX_TOKENS
     with torch.no_grad():
         cache_a, cache_b = answer_cache(config, 8), answer_cache(config, 8)
-        fused.model.model(input_ids=ids, cache=cache_a, use_cache=True)
-        per_layer.model.model(input_ids=ids, cache=cache_b, use_cache=True)
+        fused.model(input_ids=ids, cache=cache_a, use_cache=True)
+        per_layer.model(input_ids=ids, cache=cache_b, use_cache=True)
         for position, token in enumerate((7, 99, 3), start=ids.shape[1]):
-            x = fused.model.get_input_embeddings()(torch.tensor([[token]]))
+            x = fused.get_input_embeddings()(torch.tensor([[token]]))
             hidden, rows = decode_fused.step(x[0], position, cache_a, slice(2, 9))
             capture = AttentionCapture(config.num_hidden_layers, slice(2, 9))
-            reference = per_layer.model.model(
+            reference = per_layer.model(
                 inputs_embeds=x,
                 position_ids=torch.tensor([[position]]),
                 cache=cache_b,
