@@ -34,6 +34,7 @@ from app.config import (  # noqa: E402
     is_loopback,
     resolve_dataset,
 )
+from app.heap import fix_mmap_threshold  # noqa: E402
 
 EXIT_USAGE = 2
 
@@ -151,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     # Each cache says once when it is full (its memory has stopped growing): a soak's end of warm-up.
     logging.getLogger("app.cache").setLevel(logging.INFO)
+    fix_mmap_threshold()  # before the models load: a long-running server's RSS stays level (app/heap.py)
     try:
         config = parse_args(argv)
         server, backend = start(config)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -54,3 +56,46 @@ def test_the_worker_gives_the_heap_back_between_answers(tmp_path, monkeypatch):
         wait_until(lambda: trims, timeout=10)  # the worker went idle after the answer and trimmed
     finally:
         backend.close()
+
+
+_MAPPINGS_AFTER_A_FREE = """
+import ctypes, ctypes.util, sys
+import numpy as np
+sys.path.insert(0, {repo!r})
+from app import heap
+if {fix}:
+    assert heap.fix_mmap_threshold()
+class MallInfo2(ctypes.Structure):  # glibc's struct mallinfo2: ten size_t fields
+    _fields_ = [(n, ctypes.c_size_t) for n in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+        "keepcost")]
+mallinfo2 = ctypes.CDLL(ctypes.util.find_library("c")).mallinfo2
+mallinfo2.restype = MallInfo2
+SIZE = 2 << 20
+first = np.ones(SIZE, dtype=np.uint8)
+del first  # with glibc's dynamic threshold, this free raises the threshold past 2 MB
+before = mallinfo2().hblks  # blocks served by mmap
+live = [np.ones(SIZE, dtype=np.uint8) for _ in range(8)]
+print(mallinfo2().hblks - before)
+"""
+
+
+@pytest.mark.parametrize("fix", [False, True])
+def test_a_fixed_mmap_threshold_keeps_large_blocks_out_of_the_arenas(fix):
+    """glibc's default raises its mmap threshold when a mapped block is freed, and the next blocks of that
+    size come from the heap, where a trim cannot return pages they share; fixed, each is its own
+    mapping. Run in a fresh interpreter: the threshold is process-wide."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
+    script = _MAPPINGS_AFTER_A_FREE.format(repo=str(Path(__file__).resolve().parents[1]), fix=fix)
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    new_mappings = int(out.stdout.split()[-1])
+    assert new_mappings == (8 if fix else 0), out.stdout
+
+
+def test_a_threshold_the_user_set_is_kept(monkeypatch):
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "262144")
+    assert not heap.fix_mmap_threshold()
