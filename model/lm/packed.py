@@ -126,6 +126,11 @@ def _int4pack(groups: Int4Groups) -> tuple[torch.Tensor, torch.Tensor]:
     return packed, scales_and_zeros.to(torch.bfloat16).contiguous()
 
 
+def _int4pack_nbytes(packed: torch.Tensor, scales_and_zeros: torch.Tensor) -> int:
+    """Memory of the kernel's form, which is also what one call reads."""
+    return packed.numel() + scales_and_zeros.numel() * scales_and_zeros.element_size()
+
+
 def _int4pack_mm(x: torch.Tensor, packed: torch.Tensor, scales_and_zeros: torch.Tensor) -> torch.Tensor:
     """(M, K) float -> (M, N) bf16 through the kernel; the input goes to bf16 with contiguous rows, as
     the kernel requires (one conversion does both)."""
@@ -154,7 +159,7 @@ class PackedLinear(nn.Module):
 
     @property
     def packed_bytes(self) -> int:
-        return self.packed.numel() + self.scales_and_zeros.numel() * self.scales_and_zeros.element_size()
+        return _int4pack_nbytes(self.packed, self.scales_and_zeros)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (..., K) -> (..., N)
         if _wants_dense(x):
@@ -237,7 +242,7 @@ class PackedMatrix:
 
     @property
     def nbytes(self) -> int:
-        return self.packed.numel() + self.scales_and_zeros.numel() * self.scales_and_zeros.element_size()
+        return _int4pack_nbytes(self.packed, self.scales_and_zeros)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:  # (1, K) -> (1, N) float32
         out = _int4pack_mm(x, self.packed, self.scales_and_zeros).float()
@@ -343,7 +348,7 @@ class DecodeStep:
         answer's KV cache, extended by this token. Returns the last hidden state (1, hidden), after the
         final norm, and with ``capture_keys`` each layer's attention over those keys, (1, heads, len)."""
         H, KV, D = self.heads, self.kv_heads, self.head_dim
-        hidden = x.shape[-1]
+        hidden, half = x.shape[-1], D // 2
         cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
         cos, sin = cos[0], sin[0]
         rows: list[torch.Tensor] | None = [] if capture_keys is not None else None
@@ -351,7 +356,6 @@ class DecodeStep:
             h = F.rms_norm(x, (hidden,), layer.input_norm, layer.eps)
             qkv = layer.qkv(h)[0]  # ((H + 2 KV) D,)
             qk = qkv[: (H + KV) * D].view(H + KV, D)
-            half = D // 2
             qk = qk * cos + torch.cat((-qk[:, half:], qk[:, :half]), dim=-1) * sin  # rotary, q and k at once
             q, k = qk[:H], qk[H:]
             v = qkv[(H + KV) * D :].view(KV, D)
