@@ -317,9 +317,9 @@ def main() -> None:
     kv_dim = cfg.num_key_value_heads * hidden // cfg.num_attention_heads
     layer_params = 2 * hidden * hidden + 2 * hidden * kv_dim + 3 * hidden * inter
     weight_bytes = (layers * layer_params + cfg.vocab_size * hidden) * 4  # fp32; lm_head read per token
-    packed_bytes = llm.decode.bytes_per_token  # 4-bit linears + the bf16 head and its candidates' rows
+    packed_bytes = llm.decode.bytes_per_token  # 4-bit linears + the int8 head and its candidates' rows
     head = llm.decode.head
-    # Steps where the bf16 head's bound could not decide and the fp32 head ran too (model.lm.packed).
+    # Steps where the int8 head's bounds could not decide and the fp32 head ran too (model.lm.packed).
     out["head_fallback_share"] = head.fallbacks / head.steps if head is not None and head.steps else None
 
     def prefill_flops(length: int) -> float:  # weight matmuls + causal attention (QK^T and AV)

@@ -141,8 +141,25 @@ def test_decode_head_picks_the_fp32_heads_token_and_gives_its_values():
         torch.testing.assert_close(logits[top], full[top], rtol=1e-5, atol=1e-5)
         assert torch.isinf(logits[masked]).all() if masked else True
         finite = torch.isfinite(full)
-        assert (logits - full)[finite].abs().max() < 0.01 * full[finite].abs().max()  # the bf16 read
+        assert (logits - full)[finite].abs().max() < 0.01 * full[finite].abs().max()  # the int8 read
     assert head.steps == 20 and head.fallbacks == 0
+
+
+def test_decode_head_bounds_hold_for_every_token():
+    # Heavy-tailed rows (a few large weights set a row's int8 step) and hidden states with outlier
+    # dimensions, as LLMs have: every token's fp32 logit stays at or below the int8 read's upper bound.
+    g = torch.Generator().manual_seed(4)
+    weight = torch.randn(2048, 96, generator=g) * 0.05
+    weight[::7, 3] = 2.0
+    weight[::11] *= 30
+    head = DecodeHead(weight)
+    for seed in range(10):
+        hidden = torch.randn(96, generator=torch.Generator().manual_seed(seed)) * 4
+        hidden[seed] = 80.0
+        approx, upper = head.read(hidden)
+        exact = weight @ hidden
+        assert (exact <= upper).all()
+        assert (approx <= upper).all()
 
 
 def test_decode_head_falls_back_to_fp32_when_the_bound_cannot_decide():

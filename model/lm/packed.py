@@ -30,12 +30,13 @@ per-layer :class:`PackedLinear` path.
 
 The LM head is the largest single read of a step (SmolLM2: 49,152 x 576 fp32, 113 MB, 9.5 ms of a
 ~60 ms token on two cores). Its weights stay fp32 (SmolLM2's GGUF stores them, tied to the embeddings,
-as Q8_0, which the 4-bit form cannot hold), and a bf16 head's rounded logits alone flip greedy choices
-(a step of 1/16 at a logit of 16: on 21 answers, 4-bit layers with an fp32 head matched the fp32 path's
-tokens in 19, with a bf16 head in 14). :class:`DecodeHead` reads a bf16 copy (half the bytes) to find
-the :data:`HEAD_CANDIDATES` likeliest tokens, rescores them on the fp32 rows, and proves with a rounding
-bound that no other token can beat the best of them; where the bound cannot, it runs the fp32 head.
-Its greedy choice is therefore the fp32 head's.
+as Q8_0, which the 4-bit form cannot hold), and a rounded head alone flips greedy choices (a step of
+1/16 at a logit of 16: on 21 answers, 4-bit layers with an fp32 head matched the fp32 path's tokens in
+19, with a bf16 head in 14). :class:`DecodeHead` reads an int8 copy (one bf16 scale per row, a quarter
+of the bytes; torch's ``aten._weight_int8pack_mm``) to find the :data:`HEAD_CANDIDATES` tokens with the
+highest upper bounds, rescores them on the fp32 rows, and proves with each row's own error bound that no
+other token can beat the best of them; where the bounds cannot, it runs the fp32 head. Its greedy choice
+is therefore the fp32 head's.
 """
 
 from __future__ import annotations
@@ -55,14 +56,15 @@ DECODE_MAX_TOKENS = 8
 _N_MULTIPLE = 16
 # int4pack's inner K tiling; the CPU kernel accepts any of 2, 4, 8 and reads the same values.
 _INNER_K_TILES = 2
-# Tokens the bf16 head hands to the fp32 rows; more only widen the margin the bound has to beat.
+# Tokens the int8 head hands to the fp32 rows; more only widen the margin the bounds have to beat.
 HEAD_CANDIDATES = 64
-# Rounding to bf16 (8 significant bits) moves a value by at most 2^-9 of itself. One logit from bf16
-# hidden state and weights: sum_i x_i w_i (1 + d_i) with |d_i| <= 2^-8 (two roundings), so the error is
-# at most 2^-8 sum_i |x_i w_i| <= 2^-8 |x| |w| (Cauchy-Schwarz), accumulated in fp32; the logit itself is
-# then rounded to bf16 (2^-9 of its size). Both are doubled for the fp32 accumulation's own error and
-# any kernel that rounds once more.
-_BF16_PRODUCT_ERROR = 2.0**-7
+# Rounding to bf16 (8 significant bits) moves a value by at most 2^-9 of itself. The int8 head's logit
+# for row r is sum_i bf16(x_i) q_ri s_r (exact products, fp32 accumulation), rounded to bf16. Against the
+# fp32 logit sum_i x_i w_ri it errs by at most |x| |w_r - s_r q_r| (the row's quantization error,
+# Cauchy-Schwarz) + 2^-9 |x| |s_r q_r| (the input's rounding) + 2^-9 of the output (its rounding). The
+# two rounding terms are doubled for the fp32 accumulation's own error and any kernel that rounds once
+# more.
+_BF16_INPUT_ERROR = 2.0**-8
 _BF16_OUTPUT_ERROR = 2.0**-8
 
 
@@ -170,42 +172,56 @@ class PackedLinear(nn.Module):
 
 
 class DecodeHead:
-    """Greedy decoding's LM head: the fp32 head's argmax from a bf16 read of the weights (module
+    """Greedy decoding's LM head: the fp32 head's argmax from an int8 read of the weights (module
     docstring). ``weight`` is the model's fp32 head weight (V, hidden), shared, not copied."""
 
     def __init__(self, weight: torch.Tensor) -> None:
         self.weight = weight.detach()
-        self.weight_bf16 = self.weight.to(torch.bfloat16)  # (V, hidden)
-        self.max_row_norm = float(self.weight.float().norm(dim=1).max())
+        w = self.weight.float()
+        # One scale per row, rounded to the bf16 the kernel takes before the integers are chosen, so
+        # the integers are the best for the scale it multiplies by; a zero row keeps q = 0.
+        scale = (w.abs().amax(dim=1) / 127).to(torch.bfloat16)  # (V,)
+        s = scale.float()[:, None]  # (V, 1)
+        q = torch.where(s > 0, w / torch.where(s > 0, s, 1), 0).round().clamp(-127, 127)  # (V, hidden)
+        self.weight_int8 = q.to(torch.int8)
+        self.scale = scale
+        w_int8 = q * s  # (V, hidden) what the kernel reads, exactly (int8 x bf16 fits fp32)
+        # Per row: |logit - int8 logit| <= |x| * row_error + _BF16_OUTPUT_ERROR * |int8 logit|.
+        self.row_error = (w - w_int8).norm(dim=1) + _BF16_INPUT_ERROR * w_int8.norm(dim=1)  # (V,)
         self.steps = 0
-        self.fallbacks = 0  # steps where the bound could not rule out the other tokens
+        self.fallbacks = 0  # steps where the bounds could not rule out the other tokens
 
     @property
     def added_bytes(self) -> int:
-        return self.weight_bf16.numel() * self.weight_bf16.element_size()
+        return sum(t.numel() * t.element_size() for t in (self.weight_int8, self.scale, self.row_error))
 
     @property
     def bytes_per_token(self) -> int:
-        """The bf16 read and the candidates' fp32 rows (a fallback reads the fp32 head as well)."""
+        """The int8 read, its bounds and the candidates' fp32 rows (a fallback reads the fp32 head too)."""
         return self.added_bytes + HEAD_CANDIDATES * self.weight.shape[1] * self.weight.element_size()
+
+    def read(self, hidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (hidden,) -> 2 x (V,)
+        """The int8 read's logits and, per token, an upper bound on the fp32 head's logit (float32)."""
+        x = hidden.float()[None]  # (1, hidden)
+        approx = torch.ops.aten._weight_int8pack_mm(x.to(torch.bfloat16), self.weight_int8, self.scale)
+        approx = approx[0].float()  # (V,)
+        return approx, approx + approx.abs() * _BF16_OUTPUT_ERROR + self.row_error * float(x.norm())
 
     def logits(self, hidden: torch.Tensor, masked: list[int]) -> torch.Tensor:  # (hidden,) -> (V,)
         """float32 logits whose argmax is the fp32 head's with ``masked`` ids at -inf: the candidates'
-        values are the fp32 head's, the others the bf16 read's (close, for the log-probability)."""
+        values are the fp32 head's, the others the int8 read's (close, for the log-probability)."""
         self.steps += 1
-        approx = F.linear(hidden.to(torch.bfloat16), self.weight_bf16).float()  # (V,)
+        x = hidden.float()[None]  # (1, hidden)
+        approx, upper = self.read(x[0])
         approx[masked] = float("-inf")
-        top_approx, top = approx.topk(HEAD_CANDIDATES)
-        exact = F.linear(hidden.float(), self.weight[top])  # (K,) the fp32 head's values
-        best = float(exact.max())
-        # Every token outside the candidates reads at most top_approx[-1] in bf16, so in fp32 at most
-        # that plus the bound; below the best candidate, none of them can be the argmax.
-        outside = float(top_approx[-1])
-        bound = _BF16_PRODUCT_ERROR * float(hidden.float().norm()) * self.max_row_norm
-        bound += _BF16_OUTPUT_ERROR * max(abs(outside), abs(best))
-        if not outside + bound < best:
+        upper[masked] = float("-inf")
+        top_upper, top = upper.topk(HEAD_CANDIDATES)
+        exact = F.linear(x[0], self.weight[top])  # (K,) the fp32 head's values
+        # Every token outside the candidates has an fp32 logit of at most its upper bound, which is at
+        # most top_upper[-1]; below the best candidate, none of them can be the argmax.
+        if not float(top_upper[-1]) < float(exact.max()):
             self.fallbacks += 1
-            full = F.linear(hidden.float(), self.weight)
+            full = F.linear(x[0], self.weight)
             full[masked] = float("-inf")
             return full
         approx[top] = exact
@@ -244,8 +260,10 @@ class PackedMatrix:
     def nbytes(self) -> int:
         return _int4pack_nbytes(self.packed, self.scales_and_zeros)
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:  # (1, K) -> (1, N) float32
-        out = _int4pack_mm(x, self.packed, self.scales_and_zeros).float()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:  # (1, K) -> (1, N) bfloat16, or float32 with a bias
+        # The kernel's bf16 output goes on as it is: the float32 operation that reads it next (the bias,
+        # the residual add, the rotary) promotes it exactly, without a conversion of its own.
+        out = _int4pack_mm(x, self.packed, self.scales_and_zeros)
         return out if self.bias is None else out + self.bias
 
 
@@ -350,26 +368,32 @@ class DecodeStep:
         H, KV, D = self.heads, self.kv_heads, self.head_dim
         hidden, half = x.shape[-1], D // 2
         cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
-        cos, sin = cos[0], sin[0]
+        # Once a step, not once a layer: rotate_half(v) * sin is v with its halves swapped times sin with
+        # its first half negated, and the attention's scaling rides on the queries' cos and sin (q's
+        # rows), so the scores need no multiply of their own.
+        sin = torch.cat((-sin[0, :, :half], sin[0, :, half:]), dim=-1)  # (1, D)
+        row_scale = torch.ones(H + KV, 1)
+        row_scale[:H] = self.scaling
+        cos, sin = cos[0] * row_scale, sin * row_scale  # (H + KV, D)
         rows: list[torch.Tensor] | None = [] if capture_keys is not None else None
         for layer, kv_layer in zip(self.layers, cache.layers, strict=True):
             h = F.rms_norm(x, (hidden,), layer.input_norm, layer.eps)
             qkv = layer.qkv(h)[0]  # ((H + 2 KV) D,)
             qk = qkv[: (H + KV) * D].view(H + KV, D)
-            qk = qk * cos + torch.cat((-qk[:, half:], qk[:, :half]), dim=-1) * sin  # rotary, q and k at once
-            q, k = qk[:H], qk[H:]
+            qk = qk * cos + qk.view(H + KV, 2, half).flip(1).view(H + KV, D) * sin  # rotary, q and k at once
+            q, k = qk[:H], qk[H:]  # q already scaled
             v = qkv[(H + KV) * D :].view(KV, D)
             keys, values = kv_layer.update(k.view(1, KV, 1, D), v.view(1, KV, 1, D))  # (1, KV, L, D)
             # Query heads grouped by the key head they share (GQA): the keys are never copied per head.
-            scores = (q.view(KV, H // KV, D) @ keys[0].transpose(1, 2)) * self.scaling  # (KV, H // KV, L)
+            scores = q.view(KV, H // KV, D) @ keys[0].transpose(1, 2)  # (KV, H // KV, L)
             weights = torch.softmax(scores, dim=-1)  # (KV, H // KV, L)
             if rows is not None:
                 rows.append(weights.reshape(1, H, -1)[:, :, capture_keys])
             attended = (weights @ values[0]).reshape(1, H * D)
             x = x + layer.o(attended)
             h = F.rms_norm(x, (hidden,), layer.post_attention_norm, layer.eps)
-            gate_up = layer.gate_up(h)
-            x = x + layer.down(F.silu(gate_up[:, : self.intermediate]) * gate_up[:, self.intermediate :])
+            gate, up = layer.gate_up(h).split(self.intermediate, dim=-1)  # (1, intermediate) each, bf16
+            x = x + layer.down(F.silu(gate.float()) * up)
         return self.norm(x), rows
 
 
@@ -381,7 +405,7 @@ class DecodeWeights:
     packed_linears: int  # decoder-layer linears in the 4-bit form
     dense_linears: int  # decoder-layer linears left dense (a shape the kernel does not take)
     bytes_per_token: int  # weight bytes one decoding step reads on the packed path, the fp32 head included
-    added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros, bf16 head)
+    added_bytes: int  # memory of the packed copies (4-bit values + bf16 scales and zeros, int8 head)
     source: str  # where the 4-bit values came from: "gguf" (the file's own integers) or "quantized"
     head: DecodeHead | None = field(default=None, compare=False)  # the greedy head
     # The fused step that decodes a token (Llama-family models); None: the per-layer PackedLinear path.
