@@ -5,31 +5,48 @@ from __future__ import annotations
 import os
 
 import pytest
-import torch
 
 from app import heap
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-    return kb / 1024
-
 
 pytestmark = pytest.mark.skipif(not heap.available(), reason="no glibc malloc_trim here")
 
 
+_TRIM_BELOW_A_LIVE_BLOCK = """
+import sys
+import torch
+sys.path.insert(0, {repo!r})
+from app import heap
+def rss_mb():
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmRSS:")) / 1024
+# 96 MB of 48 kB blocks (under glibc's mmap threshold: they come from the heap), then one small live
+# block above them, so freeing them cannot shrink the heap from its top by itself.
+blocks = [torch.ones(12 * 1024) for _ in range(2048)]
+above = torch.ones(16)
+del blocks
+before = rss_mb()
+assert heap.release_free_heap(force=True)
+print(before, rss_mb(), int(above.sum()))
+"""
+
+
+def run_fresh(script: str) -> str:
+    """stdout of ``script`` in a fresh interpreter with the repo importable: glibc's heap layout and its
+    mmap threshold are process-wide, so what other tests left in this process must not count."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
+    code = script.format(repo=str(Path(__file__).resolve().parents[1]))
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return run.stdout
+
+
 def test_freed_pages_below_a_live_block_are_given_back():
-    # 96 MB of 48 kB tensors (under glibc's mmap threshold: they come from the heap), then one small
-    # live block above them, so freeing them cannot shrink the heap from its top by itself.
-    blocks = [torch.ones(12 * 1024) for _ in range(2048)]
-    above = torch.ones(16)
-    del blocks
-    before = rss_mb()
-    assert heap.release_free_heap(force=True)
-    after = rss_mb()
-    assert before - after > 48, (before, after)
-    assert above.sum() == 16
+    before, after, live = run_fresh(_TRIM_BELOW_A_LIVE_BLOCK).split()
+    assert float(before) - float(after) > 48, (before, after)
+    assert live == "16"
 
 
 def test_trims_are_spaced_unless_forced():
@@ -84,16 +101,9 @@ print(mallinfo2().hblks - before)
 def test_a_fixed_mmap_threshold_keeps_large_blocks_out_of_the_arenas(fix):
     """glibc's default raises its mmap threshold when a mapped block is freed, and the next blocks of that
     size come from the heap, where a trim cannot return pages they share; fixed, each is its own
-    mapping. Run in a fresh interpreter: the threshold is process-wide."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
-    script = _MAPPINGS_AFTER_A_FREE.format(repo=str(Path(__file__).resolve().parents[1]), fix=fix)
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
-    new_mappings = int(out.stdout.split()[-1])
-    assert new_mappings == (8 if fix else 0), out.stdout
+    mapping."""
+    out = run_fresh(_MAPPINGS_AFTER_A_FREE.replace("{fix}", str(fix)))
+    assert int(out.split()[-1]) == (8 if fix else 0), out
 
 
 def test_a_threshold_the_user_set_is_kept(monkeypatch):
