@@ -30,15 +30,16 @@ print(before, rss_mb(), int(above.sum()))
 """
 
 
-def run_fresh(script: str) -> str:
-    """stdout of ``script`` in a fresh interpreter with the repo importable: glibc's heap layout and its
-    mmap threshold are process-wide, so what other tests left in this process must not count."""
+def run_fresh(script: str, **fields: object) -> str:
+    """stdout of ``script`` (formatted with ``fields`` and ``repo``) in a fresh interpreter with the repo
+    importable: glibc's heap layout and its mmap threshold are process-wide, so what other tests left in
+    this process must not count."""
     import subprocess
     import sys
     from pathlib import Path
 
     env = {k: v for k, v in os.environ.items() if k != "MALLOC_MMAP_THRESHOLD_"}
-    code = script.format(repo=str(Path(__file__).resolve().parents[1]))
+    code = script.format(repo=str(Path(__file__).resolve().parents[1]), **fields)
     run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return run.stdout
 
@@ -102,7 +103,7 @@ def test_a_fixed_mmap_threshold_keeps_large_blocks_out_of_the_arenas(fix):
     """glibc's default raises its mmap threshold when a mapped block is freed, and the next blocks of that
     size come from the heap, where a trim cannot return pages they share; fixed, each is its own
     mapping."""
-    out = run_fresh(_MAPPINGS_AFTER_A_FREE.replace("{fix}", str(fix)))
+    out = run_fresh(_MAPPINGS_AFTER_A_FREE, fix=fix)
     assert int(out.split()[-1]) == (8 if fix else 0), out
 
 

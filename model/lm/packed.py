@@ -211,17 +211,17 @@ class DecodeHead:
         """float32 logits whose argmax is the fp32 head's with ``masked`` ids at -inf: the candidates'
         values are the fp32 head's, the others the int8 read's (close, for the log-probability)."""
         self.steps += 1
-        x = hidden.float()[None]  # (1, hidden)
-        approx, upper = self.read(x[0])
+        x = hidden.float()  # (hidden,)
+        approx, upper = self.read(x)
         approx[masked] = float("-inf")
         upper[masked] = float("-inf")
         top_upper, top = upper.topk(HEAD_CANDIDATES)
-        exact = F.linear(x[0], self.weight[top])  # (K,) the fp32 head's values
+        exact = F.linear(x, self.weight[top])  # (K,) the fp32 head's values
         # Every token outside the candidates has an fp32 logit of at most its upper bound, which is at
         # most top_upper[-1]; below the best candidate, none of them can be the argmax.
         if not float(top_upper[-1]) < float(exact.max()):
             self.fallbacks += 1
-            full = F.linear(x[0], self.weight)
+            full = F.linear(x, self.weight)
             full[masked] = float("-inf")
             return full
         approx[top] = exact
@@ -331,7 +331,10 @@ class DecodeStep:
         self.kv_heads = int(config.num_key_value_heads)
         first = decoder.layers[0].self_attn
         self.head_dim = int(first.head_dim)
-        self.scaling = float(first.scaling)
+        scaling = float(first.scaling)
+        # The attention's scaling rides on the queries' rows of cos and sin (see __call__).
+        self.row_scale = torch.ones(self.heads + self.kv_heads, 1)  # (H + KV, 1)
+        self.row_scale[: self.heads] = scaling
         self.intermediate = int(config.intermediate_size)
         self.rotary = decoder.rotary_emb
         self.norm = decoder.norm
@@ -372,9 +375,7 @@ class DecodeStep:
         # its first half negated, and the attention's scaling rides on the queries' cos and sin (q's
         # rows), so the scores need no multiply of their own.
         sin = torch.cat((-sin[0, :, :half], sin[0, :, half:]), dim=-1)  # (1, D)
-        row_scale = torch.ones(H + KV, 1)
-        row_scale[:H] = self.scaling
-        cos, sin = cos[0] * row_scale, sin * row_scale  # (H + KV, D)
+        cos, sin = cos[0] * self.row_scale, sin * self.row_scale  # (H + KV, D)
         rows: list[torch.Tensor] | None = [] if capture_keys is not None else None
         for layer, kv_layer in zip(self.layers, cache.layers, strict=True):
             h = F.rms_norm(x, (hidden,), layer.input_norm, layer.eps)
