@@ -973,10 +973,12 @@ class TabUi:
         card = map_card(view, self.session.selected_box)
         with self._stale_lock:
             self._stale_since = None
-            self._map_card, self._map_view = card, view
             self.map_image.image = card
             self.map_image.label = label
-        self.enlarge_button.visible = True
+            # Shown before the view is published: whoever sees ``_map_view`` set (a test waiting on
+            # it, a click on the button) finds the button there too.
+            self.enlarge_button.visible = True
+            self._map_card, self._map_view = card, view
 
     def _redraw_map(self) -> None:
         """The shown map's card again, with the object now selected marked; a stale card stays dimmed
