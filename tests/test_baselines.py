@@ -1,4 +1,5 @@
-"""The existence baselines on tiny synthetic inputs: majority class, region probe, detection rule."""
+"""The existence baselines on tiny synthetic inputs: majority class, region probe, detection rule,
+occupancy readout."""
 
 from __future__ import annotations
 
@@ -6,17 +7,20 @@ import numpy as np
 import pytest
 import torch
 
-from model.bev.detection import DetectedBox
+from model.bev.detection import OCCUPANCY_CHANNELS, DetectedBox
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES
 from model.eval.baselines import (
     MajorityClass,
+    OccupancyReadout,
     ProbeConfig,
     detection_rule,
     fit_detection_threshold,
     masked_max_pool,
+    occupancy_score,
     pool_view_features,
+    pool_view_occupancy,
     probe_predict,
     question_features,
     train_region_probe,
@@ -141,3 +145,46 @@ def test_detection_threshold_is_fit_on_training_answers():
     boxes = [[_box("car", 15.0, 0.0, score=0.2)], [_box("car", 15.0, 0.0, score=0.8)]]
     threshold = fit_detection_threshold([query, query], [False, True], boxes, [SECTORS, SECTORS])
     assert threshold == pytest.approx(0.25)  # the lowest candidate that rejects 0.2 and keeps 0.8
+
+
+def test_view_occupancy_pools_each_class_and_its_moving_share_per_sector():
+    masks = view_masks(SECTORS, GRID)
+    occupancy = np.zeros((len(OCCUPANCY_CHANNELS), 20, 20), dtype=np.float32)
+    row, col = (int(i) for i in GRID.ego_to_index(30.0, 30.0))  # front left
+    car, moving = DETECTION_CLASSES.index("car"), OCCUPANCY_CHANNELS.index("moving")
+    occupancy[car, row, col] = 0.9
+    occupancy[moving, row, col] = 0.3
+    pooled = pool_view_occupancy(occupancy, masks)  # (6, 2, 10)
+    front_left = VIEWS.index("front left")
+    assert pooled.shape == (6, 2, len(DETECTION_CLASSES))
+    assert pooled[front_left, 0, car] == pytest.approx(0.9)
+    assert pooled[front_left, 1, car] == pytest.approx(0.3)
+    assert pooled.sum() == pytest.approx(1.2)  # nothing outside front left, nothing of other classes
+    assert occupancy_score(ExistenceQuery("car", "", "front left"), pooled) == pytest.approx(0.9)
+    assert occupancy_score(ExistenceQuery("car", "moving", "front left"), pooled) == pytest.approx(0.3)
+    assert occupancy_score(ExistenceQuery("car", "parked", "back"), pooled) == 0.0
+    with pytest.raises(ValueError, match="differ"):
+        pool_view_occupancy(occupancy, masks[:, :10])
+
+
+def test_occupancy_readout_learns_where_the_score_tells_and_keeps_the_prior_where_it_does_not():
+    """Cars: "Yes" exactly when the score is high. Buses: the score is noise and "No" is the prior. A
+    readout that ignored the score would say the same for every car; one that ignored the class would
+    follow the bus's noise."""
+    rng = np.random.default_rng(0)
+    car, bus = ExistenceQuery("car", "", "front"), ExistenceQuery("bus", "", "back")
+    car_yes = rng.random(200) < 0.5
+    car_scores = np.where(car_yes, rng.uniform(0.6, 0.95, 200), rng.uniform(0.01, 0.3, 200))
+    bus_yes = rng.random(200) < 0.15
+    bus_scores = rng.uniform(0.01, 0.95, 200)
+    queries = [car] * 200 + [bus] * 200
+    scores = [*car_scores, *bus_scores]
+    answers = [*car_yes, *bus_yes]
+    readout = OccupancyReadout.fit(queries, scores, answers)
+    again = OccupancyReadout.fit(queries, scores, answers)
+    assert torch.equal(readout.weight, again.weight)  # deterministic
+    assert readout.predict([car, car], [0.9, 0.05]) == [True, False]
+    assert readout.predict([bus, bus], [0.9, 0.05]) == [False, False]
+    assert readout.predict([], []) == []
+    with pytest.raises(ValueError, match="non-empty"):
+        OccupancyReadout.fit([], [], [])

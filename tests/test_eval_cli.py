@@ -146,8 +146,8 @@ def test_quick_tables_have_their_rows(quick):
     sections = _sections((out / "tables.md").read_text())
     assert set(TABLE_TITLES) <= set(sections)
     expected_rows = {
-        TABLE_TITLES[0]: 6,  # majority, probe, detection, baseline, distilled, image tokens
-        TABLE_TITLES[1]: 6,
+        TABLE_TITLES[0]: 7,  # majority, probe, detection, occupancy, baseline, distilled, image tokens
+        TABLE_TITLES[1]: 7,
         TABLE_TITLES[2]: 2,  # baseline, distilled (image tokens not run)
         TABLE_TITLES[3]: 3,
         TABLE_TITLES[4]: 3,

@@ -16,7 +16,8 @@ from model.train.__main__ import main as train_main
 
 @pytest.fixture(scope="module")
 def tiny_detector(tmp_path_factory) -> tuple[Path, Path]:
-    """(split, detect artifact) trained with depth supervision and the depth-weighted cross-attention."""
+    """(split, detect artifact) trained with depth supervision, the depth-weighted cross-attention and
+    the occupancy branch."""
     tmp = tmp_path_factory.mktemp("stage")
     split = tmp / "split"
     args = ["--out", str(split), "--split", "train", "--scenes", "1", "--seed", "0", "--scale", "0.1"]
@@ -26,7 +27,8 @@ def tiny_detector(tmp_path_factory) -> tuple[Path, Path]:
         json.dumps(
             {
                 "model": {
-                    "encoder": {"depth_bins": 8, "depth_range": [1.0, 41.0], "depth_weighted_sca": True}
+                    "encoder": {"depth_bins": 8, "depth_range": [1.0, 41.0], "depth_weighted_sca": True},
+                    "detection": {"occupancy_weight": 1.0},
                 },
                 "detect": {"depth_weight": 1.0},
             }
@@ -52,13 +54,14 @@ def test_stage_check_scores_every_baseline_against_the_majority(tiny_detector, c
     code = check_main([str(out), "--train", str(split), "--val", str(split)])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
-    assert set(report["scores"]) == {"majority", "probe", "detection"}
+    readouts = ("probe", "detection", "occupancy")  # the detector has the occupancy branch
+    assert set(report["scores"]) == {"majority", *readouts}
     assert report["scores"]["majority"]["ci_vs_majority"] is None
-    for name in ("probe", "detection"):
+    for name in readouts:
         lo, hi = report["scores"][name]["ci_vs_majority"]
         assert lo <= hi
     assert report["val_questions"] > 0 and 0.0 <= report["val_yes_share"] <= 1.0
-    assert report["sees"] == any(report["scores"][n]["ci_vs_majority"][0] > 0 for n in ("probe", "detection"))
+    assert report["sees"] == any(report["scores"][n]["ci_vs_majority"][0] > 0 for n in readouts)
     # --require turns "does not see" into exit 1; a folder that is no checkpoint is one line and exit 2.
     assert check_main([str(out), "--train", str(split), "--val", str(split), "--require"]) == (
         0 if report["sees"] else 1

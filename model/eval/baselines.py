@@ -12,6 +12,13 @@
   within ±51.2 m, and has the asked moving status (speed > 0.2 m/s for "moving"; at most that for parked,
   stopped, standing, sitting). A box carries no rider attribute, so rider statuses check class and view.
   The score threshold is chosen on the training split (``fit_detection_threshold``), never on val.
+- **Occupancy readout** (ours, beside the paper's three): the detection head's dense occupancy branch
+  read where the question asks. Per question one number, the highest probability of the asked class in
+  the asked view sector (for "moving", of the class and the moving channel both), and a logistic
+  regression on it with a weight and a bias per class and per status, fitted on the training split.
+  The class terms alone are the majority prior; the rest is what the BEV adds to it. It reads the
+  branch that is trained on exactly what an existence question asks, where the box decoder has to
+  get centre, size and score right and the probe has one max-pooled feature vector per sector.
 """
 
 from __future__ import annotations
@@ -19,14 +26,16 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.bev.detection import DetectedBox
+from model.bev.detection import OCCUPANCY_CHANNELS, DetectedBox
 from model.data.geometry import MOVING_SPEED_MPS, BevGrid, ViewSectors, in_bev_range
 from model.data.sample import DETECTION_CLASSES
+from model.data.world.questions import QUESTION_STATUSES
 from model.eval.existence import VIEWS, ExistenceQuery
 
 # ---------------------------------------------------------------------------------------------
@@ -207,3 +216,78 @@ def fit_detection_threshold(
 
     scores = [accuracy(float(t)) for t in candidates]
     return float(candidates[int(np.argmax(scores))])
+
+
+# ---------------------------------------------------------------------------------------------
+# Occupancy readout
+
+# Every status word a question may carry ("" = any status; "sitting" as existence.py allows it).
+STATUSES: tuple[str, ...] = tuple(sorted({"", "sitting", *chain.from_iterable(QUESTION_STATUSES.values())}))
+_MOVING = OCCUPANCY_CHANNELS.index("moving")
+
+
+def pool_view_occupancy(occupancy: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """occupancy (11, rows, cols) probabilities in OCCUPANCY_CHANNELS order, masks (6, rows, cols) bool
+    view sectors -> (6, 2, 10): per view and class, the highest probability of the class in the sector
+    ([:, 0]) and of the class and the moving channel both, min(class, moving) ([:, 1])."""
+    if occupancy.shape[-2:] != masks.shape[-2:]:
+        raise ValueError(f"occupancy grid {occupancy.shape[-2:]} and mask grid {masks.shape[-2:]} differ")
+    classes = occupancy[: len(DETECTION_CLASSES)]  # (10, rows, cols)
+    moving = np.minimum(classes, occupancy[_MOVING][None])  # (10, rows, cols)
+    pooled = np.zeros((len(masks), 2, len(DETECTION_CLASSES)), dtype=np.float32)
+    for v, mask in enumerate(masks):
+        pooled[v, 0] = classes[:, mask].max(axis=1)
+        pooled[v, 1] = moving[:, mask].max(axis=1)
+    return pooled
+
+
+def occupancy_score(query: ExistenceQuery, view_occupancy: np.ndarray) -> float:
+    """The number the readout reads for ``query``, from its sample's ``pool_view_occupancy`` (6, 2, 10)."""
+    which = 1 if query.status == "moving" else 0
+    return float(view_occupancy[VIEWS.index(query.view), which, DETECTION_CLASSES.index(query.cls)])
+
+
+def _readout_features(queries: Sequence[ExistenceQuery], scores: Sequence[float]) -> Tensor:
+    """(N, 2 * (classes + statuses)): one-hot class and status, and each times the score's logit."""
+    p = np.clip(np.asarray(scores, dtype=np.float64), 1e-4, 1 - 1e-4)
+    logit = torch.tensor(np.log(p / (1 - p)), dtype=torch.float32)[:, None]  # (N, 1)
+    onehot = torch.zeros(len(queries), len(DETECTION_CLASSES) + len(STATUSES))
+    for i, q in enumerate(queries):
+        onehot[i, DETECTION_CLASSES.index(q.cls)] = 1.0
+        onehot[i, len(DETECTION_CLASSES) + STATUSES.index(q.status)] = 1.0
+    return torch.cat([onehot, onehot * logit], dim=1)
+
+
+@dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
+class OccupancyReadout:
+    weight: Tensor  # (2 * (classes + statuses),)
+    bias: Tensor  # ()
+
+    @staticmethod
+    def fit(
+        queries: Sequence[ExistenceQuery], scores: Sequence[float], answers: Sequence[bool], l2: float = 1e-3
+    ) -> OccupancyReadout:
+        """Logistic regression (L-BFGS to convergence from zeros, a small L2 term: deterministic)."""
+        if not len(queries) == len(scores) == len(answers) or not queries:
+            raise ValueError("need matching, non-empty training queries, scores and answers")
+        x = _readout_features(queries, scores)
+        y = torch.tensor(answers, dtype=torch.float32)
+        weight = torch.zeros(x.shape[1], requires_grad=True)
+        bias = torch.zeros((), requires_grad=True)
+        optimizer = torch.optim.LBFGS([weight, bias], max_iter=500, line_search_fn="strong_wolfe")
+
+        def closure() -> Tensor:
+            optimizer.zero_grad()
+            loss = nn.functional.binary_cross_entropy_with_logits(x @ weight + bias, y)
+            loss = loss + l2 * weight.square().sum()
+            loss.backward()
+            return loss
+
+        optimizer.step(closure)
+        return OccupancyReadout(weight.detach(), bias.detach())
+
+    @torch.no_grad()
+    def predict(self, queries: Sequence[ExistenceQuery], scores: Sequence[float]) -> list[bool]:
+        if not queries:
+            return []
+        return ((_readout_features(queries, scores) @ self.weight + self.bias) > 0).tolist()

@@ -43,14 +43,18 @@ from model.data.split import TrainSplit
 from model.data.world.questions import view_sectors
 from model.eval.baselines import (
     MajorityClass,
+    OccupancyReadout,
     ProbeConfig,
     RegionProbe,
     detection_rule,
     fit_detection_threshold,
+    occupancy_score,
     pool_view_features,
+    pool_view_occupancy,
     probe_predict,
     question_features,
     train_region_probe,
+    view_masks,
 )
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.existence import ExistenceQuestion, parse_existence_question
@@ -413,6 +417,7 @@ class Baseline(enum.Enum):
     MAJORITY = "majority"
     PROBE = "probe"
     DETECTION = "detection"
+    OCCUPANCY = "occupancy"  # only for a head with the occupancy branch
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors and boxes: compare by identity
@@ -420,15 +425,23 @@ class SampleFeatures:
     views: Tensor  # (6, C) region-pooled BEV features in existence.VIEWS order
     boxes: list[DetectedBox]
     sectors: ViewSectors
+    occupancy: np.ndarray | None = None  # (6, 2, 10) pool_view_occupancy; None without the branch
 
 
 @torch.no_grad()
 def sample_features(bev: Tensor, sample: Sample, head: DetectionHead, grid: BevGrid) -> SampleFeatures:
-    """bev (1, C, H, W) on ``grid``'s extent -> what the probe and the detection rule read."""
+    """bev (1, C, H, W) on ``grid``'s extent -> what the probe, the detection rule and the occupancy
+    readout read."""
     sectors = view_sectors(sample)
     views = pool_view_features(bev, sectors, grid)[0]  # (6, C)
-    boxes = decode(head(bev), head.config)[0]
-    return SampleFeatures(views, boxes, sectors)
+    out = head(bev)
+    boxes = decode(out, head.config)[0]
+    occupancy = None
+    if out.occupancy is not None:
+        probs = torch.sigmoid(out.occupancy[0]).numpy()  # (11, rows, cols)
+        masks = view_masks(sectors, grid.with_cells(probs.shape[-2], probs.shape[-1]))
+        occupancy = pool_view_occupancy(probs, masks)
+    return SampleFeatures(views, boxes, sectors, occupancy)
 
 
 @dataclass(frozen=True, eq=False)  # holds a module: compare by identity
@@ -437,6 +450,7 @@ class BaselineFit:
     probe: RegionProbe
     probe_config: ProbeConfig
     detection_threshold: float  # chosen on the training questions (fit_detection_threshold)
+    occupancy: OccupancyReadout | None  # None when the features carry no occupancy
     train_questions: int
     train_samples: int
     train_accuracy: dict[Baseline, float] = field(default_factory=dict)
@@ -447,8 +461,8 @@ def fit_baselines(
     features: Mapping[str, SampleFeatures],
     probe_config: ProbeConfig,
 ) -> BaselineFit:
-    """Majority class, probe and detection threshold from training questions and their samples'
-    features (sample token -> SampleFeatures)."""
+    """Majority class, probe, detection threshold and occupancy readout from training questions and
+    their samples' features (sample token -> SampleFeatures)."""
     if not questions:
         raise ValueError("fitting the existence baselines needs training questions")
     classes = [q.query.cls for q in questions]
@@ -460,7 +474,12 @@ def fit_baselines(
     threshold = fit_detection_threshold(
         [q.query for q in questions], answers, [x.boxes for x in f], [x.sectors for x in f]
     )
-    fit = BaselineFit(majority, probe, probe_config, threshold, len(questions), len(features))
+    readout = None
+    if all(x.occupancy is not None for x in f):
+        readout = OccupancyReadout.fit(
+            [q.query for q in questions], _occupancy_scores(questions, features), answers
+        )
+    fit = BaselineFit(majority, probe, probe_config, threshold, readout, len(questions), len(features))
     accuracy = {
         baseline: sum(g == a for g, a in zip(guesses, answers, strict=True)) / len(answers)
         for baseline, guesses in predict_baselines(fit, questions, features).items()
@@ -473,14 +492,27 @@ def _question_pool(questions: Sequence[ExistenceQuestion], features: Mapping[str
     return question_features(views, [q.query.view for q in questions])  # (N, C)
 
 
+def _occupancy_scores(
+    questions: Sequence[ExistenceQuestion], features: Mapping[str, SampleFeatures]
+) -> list[float]:
+    scores = []
+    for q in questions:
+        occupancy = features[q.sample_token].occupancy
+        if occupancy is None:
+            raise ValueError(f"sample {q.sample_token} has no occupancy for the occupancy readout")
+        scores.append(occupancy_score(q.query, occupancy))
+    return scores
+
+
 def predict_baselines(
     fit: BaselineFit, questions: Sequence[ExistenceQuestion], features: Mapping[str, SampleFeatures]
 ) -> dict[Baseline, list[bool]]:
-    """Each baseline's yes/no per question."""
+    """Each baseline's yes/no per question (the occupancy readout only where it was fitted)."""
+    names = [b for b in Baseline if b is not Baseline.OCCUPANCY or fit.occupancy is not None]
     if not questions:
-        return {b: [] for b in Baseline}
+        return {b: [] for b in names}
     classes = [q.query.cls for q in questions]
-    return {
+    guesses = {
         Baseline.MAJORITY: [fit.majority.predict(c) for c in classes],
         Baseline.PROBE: probe_predict(fit.probe, _question_pool(questions, features), classes),
         Baseline.DETECTION: [
@@ -493,3 +525,7 @@ def predict_baselines(
             for q in questions
         ],
     }
+    if fit.occupancy is not None:
+        queries = [q.query for q in questions]
+        guesses[Baseline.OCCUPANCY] = fit.occupancy.predict(queries, _occupancy_scores(questions, features))
+    return guesses

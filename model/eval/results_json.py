@@ -258,10 +258,11 @@ def headline_json(s: Sections, train_wall_s: float | None = None) -> dict:
         "majority": "majority",
         "probe": "probe",
         "detection_rule": "detection",
+        "occupancy_rule": "occupancy",
     }
     avg = {k: 100 * reports[v].overall.accuracy for k, v in names.items() if v in reports}
     recall = {n: reports[n].overall.recall for n in ("baseline", "distilled") if n in reports}
-    cis: dict[str, dict[str, list[float]]] = {"majority": {}, "probe": {}}
+    cis: dict[str, dict[str, list[float]]] = {"majority": {}, "probe": {}, "occupancy": {}}
     if "distilled" in correct:
         for other in cis:
             if other in correct and len(frames) >= 2:
@@ -277,6 +278,7 @@ def headline_json(s: Sections, train_wall_s: float | None = None) -> dict:
         "existence_yes_recall": recall,
         "existence_ci_vs_majority": cis["majority"],
         "existence_ci_vs_probe": cis["probe"],
+        "existence_ci_vs_occupancy_rule": cis["occupancy"],
         "detection_map": {n: x.mean_ap for n, x in det.items()},
         "detection_nds": {n: x.nd_score for n, x in det.items()},
         "pointing_hit": numbers(hit, {n: NO_YES_TARGETS for n in hit}),

@@ -59,10 +59,11 @@ def short_llm(name: str) -> str:
 # Existence (Tables 1 and 2)
 
 
-BASELINE_ROWS: tuple[tuple[Baseline, str, str], ...] = (
+BASELINE_ROWS: tuple[tuple[Baseline, str, str | None], ...] = (
     (Baseline.MAJORITY, "Majority class (train prior)", "Majority class"),
     (Baseline.PROBE, "Linear probe (region-masked, baseline BEV)", "Linear probe"),
     (Baseline.DETECTION, "Detection rule (baseline detection head)", "Detection (UniAD)"),
+    (Baseline.OCCUPANCY, "Occupancy readout (baseline occupancy branch)", None),
 )
 
 
@@ -81,7 +82,7 @@ def existence_rows(s: Sections, table: str) -> list[Row]:
     for baseline, label, paper in BASELINE_ROWS:
         report = reports.get(baseline.value)
         values = existence_values(report) if report is not None else {}
-        reason = None if report is not None else _missing(qa, "baselines")
+        reason = None if report is not None else qa.missing.get(baseline.value, _missing(qa, "baselines"))
         per_item = percent_per_item(s.existence.correct.get(baseline.value), "avg", "acc", units=frames)
         rows.append(
             Row(_label(label, reason), values, paper if table == "table1" else None, per_item=per_item)

@@ -311,6 +311,8 @@ def run_qa(
             start = time.perf_counter()
             try:
                 fit, baselines = _baselines(options, data, selection, model, entries[name].directory, store)
+                if fit.occupancy is None:
+                    missing[Baseline.OCCUPANCY.value] = "not run: the detection head has no occupancy branch"
             except Exception as e:  # one failing section must not lose an hour of others: say so, go on
                 missing["baselines"] = _failed(e, progress)
             progress.timed("baselines (fit on train, predict val)", time.perf_counter() - start)
@@ -506,8 +508,8 @@ def _baselines(
     directory: Path,
     store: BevStore,
 ) -> tuple[BaselineFit, dict[Baseline, list[bool]]]:
-    """Fit majority class, probe and detection threshold on the train split with the baseline's
-    encoder and detection head; predict the selected val questions."""
+    """Fit majority class, probe, detection threshold and occupancy readout on the train split with the
+    baseline's encoder and detection head; predict the selected val questions."""
     caps = options.caps
     head = model.detection
     if head is None:

@@ -1,16 +1,16 @@
 """Does the BEV see, before the LLM is asked to read it? The existence baselines of one detector artifact.
 
 Between detect and align the question is whether the BEV holds what an existence question asks. The
-region-masked probe and the detection rule (``model.eval.baselines``) answer it without an LLM: fitted
-on training key frames, scored on every val existence question, against the majority class. An encoder
-whose probe and rule do not beat the majority class on val gives the LLM nothing to read, so align
-should not start on it.
+region-masked probe, the detection rule and the occupancy readout (``model.eval.baselines``) answer it
+without an LLM: fitted on training key frames, scored on every val existence question, against the
+majority class. An encoder none of whose readouts beats the majority class on val gives the LLM nothing
+to read, so align should not start on it.
 
     python -m model.eval.stage_check runs/detect --train data/train --val data/val [--require]
 
 Prints one JSON object: per baseline, val accuracy, yes-recall and the 95 % interval of (baseline −
-majority), resampling whole key frames. ``--require`` exits 1 unless the probe or the detection rule
-has an interval above 0 (the gate ``scripts/train_shipped.sh`` applies before align). Exit 2: bad
+majority), resampling whole key frames. ``--require`` exits 1 unless some readout has an interval
+above 0 (the gate ``scripts/train_shipped.sh`` applies before align). Exit 2: bad
 arguments or data.
 """
 
@@ -62,7 +62,8 @@ class StageCheck:
 
     @property
     def sees(self) -> bool:
-        """The probe or the detection rule beats the majority class on val (interval above 0)."""
+        """Some readout (probe, detection rule, occupancy) beats the majority class on val (its interval
+        above 0)."""
         return any(
             s.ci_vs_majority is not None and s.ci_vs_majority[0] > 0
             for name, s in self.scores.items()
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train", type=Path, required=True, help="the split the baselines are fitted on")
     parser.add_argument("--val", type=Path, required=True, help="the split they are scored on")
     parser.add_argument("--max-train-frames", type=int, default=60)
-    parser.add_argument("--require", action="store_true", help="exit 1 unless probe or rule beats majority")
+    parser.add_argument("--require", action="store_true", help="exit 1 unless a readout beats majority")
     args = parser.parse_args(argv)
     try:
         check = stage_check(
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(dataclasses.asdict(check) | {"sees": check.sees}, indent=2))
     if args.require and not check.sees:
         print(
-            "stage check: neither the probe nor the detection rule beats the majority class on val: "
+            "stage check: no readout (probe, detection rule, occupancy) beats the majority class on val: "
             "the BEV does not yet hold what the existence questions ask",
             file=sys.stderr,
         )
