@@ -32,9 +32,9 @@ stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished ar
   tally
 }
 stage detect runs/detect
-# The gate before align: the BEV must already hold what the existence questions ask (the probe or the
-# detection rule above the majority class on val), or the LLM has nothing to read. STAGE_CHECK=warn
-# records the check and goes on.
+# The gate before align: the BEV must already hold what the existence questions ask (the probe, the
+# detection rule or the occupancy readout above the majority class on val), or the LLM has nothing to
+# read. STAGE_CHECK=warn records the check and goes on.
 if [ ! -f runs/detect/stage_check.json ]; then
   rc=0
   $PY -m model.eval.stage_check runs/detect --train data/train --val data/val --require \
