@@ -148,18 +148,18 @@ def test_detection_threshold_is_fit_on_training_answers():
 
 
 def test_view_occupancy_pools_each_class_and_its_moving_share_per_sector():
-    masks = view_masks(SECTORS, GRID)
-    occupancy = np.zeros((len(OCCUPANCY_CHANNELS), 20, 20), dtype=np.float32)
+    masks = torch.from_numpy(view_masks(SECTORS, GRID))
+    occupancy = torch.zeros(1, len(OCCUPANCY_CHANNELS), 20, 20)
     row, col = (int(i) for i in GRID.ego_to_index(30.0, 30.0))  # front left
     car, moving = DETECTION_CLASSES.index("car"), OCCUPANCY_CHANNELS.index("moving")
-    occupancy[car, row, col] = 0.9
-    occupancy[moving, row, col] = 0.3
-    pooled = pool_view_occupancy(occupancy, masks)  # (6, 2, 10)
+    occupancy[0, car, row, col] = 0.9
+    occupancy[0, moving, row, col] = 0.3
+    pooled = pool_view_occupancy(occupancy, masks)[0]  # (6, 2, 10)
     front_left = VIEWS.index("front left")
     assert pooled.shape == (6, 2, len(DETECTION_CLASSES))
     assert pooled[front_left, 0, car] == pytest.approx(0.9)
     assert pooled[front_left, 1, car] == pytest.approx(0.3)
-    assert pooled.sum() == pytest.approx(1.2)  # nothing outside front left, nothing of other classes
+    assert float(pooled.sum()) == pytest.approx(1.2)  # nothing outside front left, nothing of other classes
     assert occupancy_score(ExistenceQuery("car", "", "front left"), pooled) == pytest.approx(0.9)
     assert occupancy_score(ExistenceQuery("car", "moving", "front left"), pooled) == pytest.approx(0.3)
     assert occupancy_score(ExistenceQuery("car", "parked", "back"), pooled) == 0.0

@@ -89,11 +89,15 @@ def masked_max_pool(bev: Tensor, masks: Tensor) -> Tensor:
     return masked.flatten(-2).amax(dim=-1)
 
 
+def sector_masks(sectors: ViewSectors, grid: BevGrid, bev: Tensor) -> Tensor:
+    """(6, H, W) bool view masks for ``bev`` (..., H, W), a map on ``grid``'s extent at its own resolution."""
+    grid = grid.with_cells(bev.shape[-2], bev.shape[-1])
+    return torch.from_numpy(view_masks(sectors, grid)).to(bev.device)
+
+
 def pool_view_features(bev: Tensor, sectors: ViewSectors, grid: BevGrid) -> Tensor:
     """BEV features (B, C, H, W) on ``grid``'s resolution -> (B, 6, C) region features in VIEWS order."""
-    grid = grid.with_cells(bev.shape[-2], bev.shape[-1])
-    masks = torch.from_numpy(view_masks(sectors, grid)).to(bev.device)
-    return masked_max_pool(bev, masks)
+    return masked_max_pool(bev, sector_masks(sectors, grid, bev))
 
 
 class RegionProbe(nn.Module):
@@ -226,22 +230,16 @@ STATUSES: tuple[str, ...] = tuple(sorted({"", "sitting", *chain.from_iterable(QU
 _MOVING = OCCUPANCY_CHANNELS.index("moving")
 
 
-def pool_view_occupancy(occupancy: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """occupancy (11, rows, cols) probabilities in OCCUPANCY_CHANNELS order, masks (6, rows, cols) bool
-    view sectors -> (6, 2, 10): per view and class, the highest probability of the class in the sector
-    ([:, 0]) and of the class and the moving channel both, min(class, moving) ([:, 1])."""
-    if occupancy.shape[-2:] != masks.shape[-2:]:
-        raise ValueError(f"occupancy grid {occupancy.shape[-2:]} and mask grid {masks.shape[-2:]} differ")
-    classes = occupancy[: len(DETECTION_CLASSES)]  # (10, rows, cols)
-    moving = np.minimum(classes, occupancy[_MOVING][None])  # (10, rows, cols)
-    pooled = np.zeros((len(masks), 2, len(DETECTION_CLASSES)), dtype=np.float32)
-    for v, mask in enumerate(masks):
-        pooled[v, 0] = classes[:, mask].max(axis=1)
-        pooled[v, 1] = moving[:, mask].max(axis=1)
-    return pooled
+def pool_view_occupancy(occupancy: Tensor, masks: Tensor) -> Tensor:
+    """occupancy (B, 11, H, W) probabilities in OCCUPANCY_CHANNELS order, masks (6, H, W) bool view
+    sectors -> (B, 6, 2, 10): per view and class, the highest probability of the class in the sector
+    ([..., 0, :]) and of the class and the moving channel both, min(class, moving) ([..., 1, :])."""
+    classes = occupancy[:, : len(DETECTION_CLASSES)]  # (B, 10, H, W)
+    moving = torch.minimum(classes, occupancy[:, _MOVING : _MOVING + 1])  # (B, 10, H, W)
+    return torch.stack([masked_max_pool(classes, masks), masked_max_pool(moving, masks)], dim=2)
 
 
-def occupancy_score(query: ExistenceQuery, view_occupancy: np.ndarray) -> float:
+def occupancy_score(query: ExistenceQuery, view_occupancy: Tensor) -> float:
     """The number the readout reads for ``query``, from its sample's ``pool_view_occupancy`` (6, 2, 10)."""
     which = 1 if query.status == "moving" else 0
     return float(view_occupancy[VIEWS.index(query.view), which, DETECTION_CLASSES.index(query.cls)])

@@ -48,13 +48,13 @@ from model.eval.baselines import (
     RegionProbe,
     detection_rule,
     fit_detection_threshold,
+    masked_max_pool,
     occupancy_score,
-    pool_view_features,
     pool_view_occupancy,
     probe_predict,
     question_features,
+    sector_masks,
     train_region_probe,
-    view_masks,
 )
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
 from model.eval.existence import ExistenceQuestion, parse_existence_question
@@ -425,7 +425,7 @@ class SampleFeatures:
     views: Tensor  # (6, C) region-pooled BEV features in existence.VIEWS order
     boxes: list[DetectedBox]
     sectors: ViewSectors
-    occupancy: np.ndarray | None = None  # (6, 2, 10) pool_view_occupancy; None without the branch
+    occupancy: Tensor | None = None  # (6, 2, 10) pool_view_occupancy; None without the branch
 
 
 @torch.no_grad()
@@ -433,14 +433,13 @@ def sample_features(bev: Tensor, sample: Sample, head: DetectionHead, grid: BevG
     """bev (1, C, H, W) on ``grid``'s extent -> what the probe, the detection rule and the occupancy
     readout read."""
     sectors = view_sectors(sample)
-    views = pool_view_features(bev, sectors, grid)[0]  # (6, C)
+    masks = sector_masks(sectors, grid, bev)  # (6, H, W); the head's maps share the BEV's grid
+    views = masked_max_pool(bev, masks)[0]  # (6, C)
     out = head(bev)
     boxes = decode(out, head.config)[0]
     occupancy = None
     if out.occupancy is not None:
-        probs = torch.sigmoid(out.occupancy[0]).numpy()  # (11, rows, cols)
-        masks = view_masks(sectors, grid.with_cells(probs.shape[-2], probs.shape[-1]))
-        occupancy = pool_view_occupancy(probs, masks)
+        occupancy = pool_view_occupancy(torch.sigmoid(out.occupancy), masks)[0]  # (6, 2, 10)
     return SampleFeatures(views, boxes, sectors, occupancy)
 
 
