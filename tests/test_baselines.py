@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from model.bev.detection import OCCUPANCY_CHANNELS, DetectedBox
+from model.data.existence_query import VIEWS, ExistenceQuery
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES
@@ -26,7 +27,6 @@ from model.eval.baselines import (
     train_region_probe,
     view_masks,
 )
-from model.eval.existence import VIEWS, ExistenceQuery
 
 SECTORS = ViewSectors.from_calibration(
     {n: (c.K, c.T_ego_from_cam, c.width) for n, c in make_rig(0.25).items()}

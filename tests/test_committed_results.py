@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from model.data.answers import parse_yes_no
-from model.eval.existence import parse_existence_question
+from model.data.existence_query import parse_existence_question
 from model.eval.metrics import existence_report
 
 REPO = Path(__file__).resolve().parents[1]

@@ -11,6 +11,7 @@ import pytest
 from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, KeyFrame, QAItem, SceneQA, iter_qa
 from model.data.ego3d import Ego3DItem, format_options
+from model.data.existence_query import VIEWS, ExistenceQuery, parse_existence_question
 from model.data.geometry import EGO_CENTER_X, EGO_SIZE_LWH, make_transform, rot_z
 from model.data.rig import make_rig
 from model.data.sample import DETECTION_CLASSES, Box3D, CameraView, DataError, Sample
@@ -29,12 +30,7 @@ from model.drive.planning import (
 )
 from model.eval import language
 from model.eval.ego3d_eval import ego3d_scores, parse_choice, parse_distance, unparsed_distance_error
-from model.eval.existence import (
-    VIEWS,
-    ExistenceQuery,
-    collect_existence_questions,
-    parse_existence_question,
-)
+from model.eval.existence import collect_existence_questions
 from model.eval.language import (
     DriveLMPrediction,
     JavaMissingError,

@@ -21,11 +21,11 @@ from model.bev.history import eval_mode
 from model.bev.inputs import CameraBatch, samples_to_batch
 from model.config import ModelConfig
 from model.data.drivelm import iter_qa, load_drivelm
+from model.data.existence_query import parse_existence_question
 from model.data.nuscenes import NuScenes
 from model.data.sample import Sample
 from model.data.split import find_drivelm, find_version
 from model.data.world.__main__ import main as generate_main
-from model.eval.existence import parse_existence_question
 from model.lm.bevlm import BevLM
 from model.lm.llm import LoadedLlm, TinySpec, load_llm
 from model.train.config import OptimConfig, tiny_preset

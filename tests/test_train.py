@@ -20,7 +20,9 @@ from safetensors.torch import load_file
 from model.assemble import load_detector
 from model.bev.planner import Command, driving_command, future_waypoints
 from model.config import ConfigError, apply_overrides, config_to_dict
+from model.data.existence_query import parse_existence_question
 from model.data.geometry import make_transform, rot_z
+from model.data.split import DataConfig, TrainSplit
 from model.data.world.__main__ import main as generate_main
 from model.lm.checkpoint import read_checkpoint_info
 from model.train.__main__ import main as train_main
@@ -253,6 +255,32 @@ def test_align_loss_decreases_on_a_repeated_batch(split_dir, chain, tmp_path):
     )
     losses = [r["loss"] for r in metrics(out, "align")]
     assert sum(losses[-3:]) < 0.8 * sum(losses[:3])
+
+
+def test_existence_only_align_packs_every_existence_question_and_nothing_else(split_dir, chain, tmp_path):
+    split = TrainSplit(split_dir, DataConfig(max_samples=1))
+    (item,) = split.items
+    pairs = item.qa_in(("perception",))
+    existence = [p for p in pairs if parse_existence_question(p.question) is not None]
+    assert 0 < len(existence) < len(pairs)  # the sample has other perception QA to leave out
+    config = write_config(
+        tmp_path / "c.json",
+        {
+            "data": {"max_samples": 1},
+            "align": {"existence_only": True, "max_qa_per_sample": None, "loop": {"global_batch": 1}},
+        },
+    )
+    out = tmp_path / "run"
+    init = ["--init", str(chain["detect"]), "--config", str(config), "--steps", "2"]
+    assert train("align", split_dir, out, *init) == 0
+    assert [r["qa_per_sample"] for r in metrics(out, "align")] == [len(existence)] * 2
+
+
+def test_existence_only_needs_the_perception_category(tmp_path):
+    data = {"distill": {"existence_only": True, "categories": ["planning"]}}
+    path = write_config(tmp_path / "c.json", data)
+    with pytest.raises(ConfigError, match="distill.existence_only needs 'perception'"):
+        load_config(path, tiny_preset())
 
 
 # ---------------------------------------------------------------------------------------------

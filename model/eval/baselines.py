@@ -33,10 +33,10 @@ import torch
 from torch import Tensor, nn
 
 from model.bev.detection import OCCUPANCY_CHANNELS, DetectedBox
+from model.data.existence_query import VIEWS, ExistenceQuery
 from model.data.geometry import MOVING_SPEED_MPS, BevGrid, ViewSectors, in_bev_range
 from model.data.sample import DETECTION_CLASSES
 from model.data.world.questions import QUESTION_STATUSES
-from model.eval.existence import VIEWS, ExistenceQuery
 
 # ---------------------------------------------------------------------------------------------
 # Majority class
@@ -225,7 +225,7 @@ def fit_detection_threshold(
 # ---------------------------------------------------------------------------------------------
 # Occupancy readout
 
-# Every status word a question may carry ("" = any status; "sitting" as existence.py allows it).
+# Every status word a question may carry ("" = any status; "sitting" as existence_query.py allows it).
 STATUSES: tuple[str, ...] = tuple(sorted({"", "sitting", *chain.from_iterable(QUESTION_STATUSES.values())}))
 _MOVING = OCCUPANCY_CHANNELS.index("moving")
 

@@ -37,6 +37,7 @@ from model.bev.history import KeyFrameBev
 from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, KeyFrame, SceneQA, iter_qa
 from model.data.ego3d import Ego3DItem
+from model.data.existence_query import parse_existence_question
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.sample import Sample
 from model.data.split import TrainSplit
@@ -57,7 +58,7 @@ from model.eval.baselines import (
     train_region_probe,
 )
 from model.eval.ego3d_eval import MCQ_CATEGORIES, NUMERIC_CATEGORY
-from model.eval.existence import ExistenceQuestion, parse_existence_question
+from model.eval.existence import ExistenceQuestion
 from model.eval.language import challenge_test_file
 from model.lm.attribution import MapMethod, answer_map, faithfulness
 

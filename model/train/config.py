@@ -45,6 +45,11 @@ def _check_max_qa(name: str, value: int | None) -> None:
         raise ConfigError(f"{name} must be >= 1 or null, got {value}")
 
 
+def _check_existence_only(name: str, existence_only: bool, categories: tuple[str, ...]) -> None:
+    if existence_only and "perception" not in categories:
+        raise ConfigError(f"{name}.existence_only needs 'perception' in {name}.categories, got {categories}")
+
+
 class Schedule(enum.Enum):
     COSINE = "cosine"  # linear warm-up, then cosine decay to ``min_lr_ratio * lr`` (paper: align)
     CONSTANT = "constant"  # linear warm-up, then flat
@@ -145,10 +150,16 @@ class AlignConfig:
     # Among the yes/no QA of a sample's subset, as many "Yes." as "No." where the sample has both, so
     # the projector cannot learn the prior ("No.") instead of the BEV.
     balance_yes_no: bool = False
+    # Only the existence questions among the categories' QA ("Are there parked cars to the back left of
+    # the ego car?"). Packed six to a sample among the other perception QA, ~2 are existence questions,
+    # and the aligned LLM answered them below the majority class; with every existence question of a
+    # sample and nothing else, above it (see the README's training section).
+    existence_only: bool = False
 
     def __post_init__(self) -> None:
         _check_categories("align.categories", self.categories)
         _check_max_qa("align.max_qa_per_sample", self.max_qa_per_sample)
+        _check_existence_only("align", self.existence_only, self.categories)
 
 
 @dataclass(frozen=True)
@@ -169,10 +180,12 @@ class DistillConfig:
     max_qa_per_sample: int | None = 8
     answer_loss: AnswerLoss = AnswerLoss.PER_TOKEN  # as AlignConfig.answer_loss
     balance_yes_no: bool = False  # as AlignConfig.balance_yes_no
+    existence_only: bool = False  # as AlignConfig.existence_only
 
     def __post_init__(self) -> None:
         _check_categories("distill.categories", self.categories)
         _check_max_qa("distill.max_qa_per_sample", self.max_qa_per_sample)
+        _check_existence_only("distill", self.existence_only, self.categories)
         if self.projector_lr < 0 or self.vqa_weight < 0 or self.detection_weight < 0:
             raise ConfigError("distill: projector_lr, vqa_weight and detection_weight must be >= 0")
 

@@ -57,7 +57,8 @@ from model.bev.planner import (
 from model.config import ConfigError, ModelConfig, apply_overrides, config_diff
 from model.data.atomic import staging_dir
 from model.data.drivelm import QA_CATEGORIES
-from model.data.split import SplitItem, TrainSplit, select_qa, spread
+from model.data.existence_query import parse_existence_question
+from model.data.split import QAPair, SplitItem, TrainSplit, select_qa, spread
 from model.lm.bevlm import AnswerLoss, BevLM
 from model.lm.checkpoint import (
     CONFIG_FILE,
@@ -336,6 +337,21 @@ class _QAStage(_StageBase):
     max_qa: int | None
     answer_loss: AnswerLoss
     balance_yes_no: bool
+    existence_only: bool
+
+    def _pairs(self, item: SplitItem) -> tuple[QAPair, ...]:
+        """The QA this stage trains on: the sample's in ``categories``, only its existence questions
+        with ``existence_only``."""
+        pairs = item.qa_in(self.categories)
+        if self.existence_only:
+            pairs = tuple(p for p in pairs if parse_existence_question(p.question) is not None)
+        return pairs
+
+    def _qa_items(self, split: TrainSplit) -> list[SplitItem]:
+        items = [item for item in split.with_qa(self.categories) if self._pairs(item)]
+        if not items:
+            raise ConfigError(f"{self.name}: no sample of {split.root} has an existence question")
+        return items
 
     def _qa_loss(self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots) -> tuple[list[Tensor], int]:
         """Per-sample mean CE over each sample's packed QA (``BevLM.tokens``' input: BEV (B, C, H, W) or
@@ -343,7 +359,7 @@ class _QAStage(_StageBase):
         losses, n_qa = [], 0
         for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
             pairs = select_qa(
-                item.qa_in(self.categories),
+                self._pairs(item),
                 self.max_qa,
                 self.config.seed,
                 slot.epoch,
@@ -385,7 +401,8 @@ class AlignStage(_QAStage):
         self.categories = config.align.categories
         self.max_qa = config.align.max_qa_per_sample
         self.answer_loss, self.balance_yes_no = config.align.answer_loss, config.align.balance_yes_no
-        self.items = split.with_qa(self.categories)
+        self.existence_only = config.align.existence_only
+        self.items = self._qa_items(split)
         self.llm_ref = self.llm
 
     def param_groups(self) -> list[ParamGroup]:
@@ -503,7 +520,8 @@ class DistillStage(_QAStage):
         d = config.distill
         self.categories, self.max_qa = d.categories, d.max_qa_per_sample
         self.answer_loss, self.balance_yes_no = d.answer_loss, d.balance_yes_no
-        self.items = split.with_qa(self.categories)
+        self.existence_only = d.existence_only
+        self.items = self._qa_items(split)
         # A random decoder carries no LLM identity the viewer could check; its projector is not exported.
         self.llm_ref = None if random_aux else self.llm
 
