@@ -6,7 +6,9 @@ The figures are for the default answering path, SmolLM2's linears decoded in the
 (``model.lm.packed``). Beside them, the fp32 path (the reference, which training uses) gives
 ``decode_fp32_tokens_per_s`` and ``prefill_bev_625_fp32_s``, and ``answers_equal_fp32_share`` is the
 share of greedy answers on a fixed set of questions over several samples that the two paths give token
-for token alike. The two paths' follow-ups and prefills are timed in turns within each repeat, so
+for token alike; ``recheck_share`` is the share of decoding steps whose near tie (best two logits within
+``recheck_margin``) was decided again on the fp32 weights, and ``answers_equal_fp32_share_no_recheck``
+the agreement without that. The two paths' follow-ups and prefills are timed in turns within each repeat, so
 their ratio (``decode_speedup_vs_fp32``) is measured side by side. ``llamacpp_*`` time llama.cpp on the
 same GGUF with the same threads, through ``bench/llamacpp_decode.py`` in the venv
 ``scripts/setup_llamacpp.sh`` builds; where that is not there, they are null and ``llamacpp_reason``
@@ -41,6 +43,7 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -281,8 +284,22 @@ def main() -> None:
     )
     with torch.no_grad():
         samples = [model.tokens(encode(seed)) for seed in range(1, AGREEMENT_SAMPLES + 1)]
+    head = llm.decode.head
+    steps0, rechecks0 = head.steps, head.rechecks
     out["answers_equal_fp32_share"] = answers_equal_share(model, model_fp32, samples, n_new)
     out["answers_compared"] = len(samples) * len(AGREEMENT_QUESTIONS)
+    rechecks = head.rechecks - rechecks0
+    # Steps whose near tie was decided again on the fp32 weights (a redone step reads the head twice).
+    out["recheck_margin"] = llm.decode.recheck_margin
+    out["recheck_share"] = rechecks / max(1, head.steps - steps0 - rechecks)
+    # The same answers without the recheck: what it buys.
+    llm_no_recheck = replace(llm, decode=replace(llm.decode, recheck_margin=0.0))
+    model_no_recheck = BevLM(encoder, llm_no_recheck, model.config)
+    for name, module in model_no_recheck.trainable_modules().items():
+        module.load_state_dict(model.trainable_modules()[name].state_dict())
+    out["answers_equal_fp32_share_no_recheck"] = answers_equal_share(
+        model_no_recheck, model_fp32, samples, n_new
+    )
 
     if not args.skip_2500:
         projector = ProjectorConfig(token_grid=(50, 50))

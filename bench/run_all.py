@@ -140,6 +140,8 @@ BENCHES: tuple[Bench, ...] = (
             ),
             Headline("decode bandwidth bound, 4-bit path", ("bandwidth_bound_tokens_per_s",), "tokens/s"),
             Headline("greedy answers equal to the fp32 path", ("answers_equal_fp32_share",), "share"),
+            Headline("the same without that recheck", ("answers_equal_fp32_share_no_recheck",), "share"),
+            Headline("decoding steps decided again on fp32", ("recheck_share",), "share"),
             Headline("llama.cpp decode, same GGUF and threads", ("llamacpp_tokens_per_s",), "tokens/s"),
             Headline("prefill 625 BEV tokens, default path", ("prefill_bev_625_s",), "s"),
             Headline("prefill 625 BEV tokens, fp32 path", ("prefill_bev_625_fp32_s",), "s"),

@@ -5,7 +5,9 @@ integers read and cached, ``--llm DIR`` quantized at load, and the ``--no-packed
 
 from __future__ import annotations
 
+import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -264,6 +266,31 @@ def test_tiny_decode_logits_close_and_greedy_tokens_and_attention_equal(tiny_pai
         logits_b = fp32.llm(inputs_embeds=x, position_ids=position_ids, cache=cache_b).logits[0, -1]
     assert (logits_a - logits_b).abs().max() <= 0.02 * logits_b.abs().max()
     assert int(logits_a.argmax()) == int(logits_b.argmax())
+
+
+def test_near_ties_are_decided_again_on_the_fp32_weights(tiny_pair):
+    """A margin no step clears redoes every step on the fp32 weights: the fp32 path's answers exactly.
+    A margin of 0 redoes none."""
+    packed, fp32 = tiny_pair
+    llm = packed.llm_info
+    head = llm.decode.head
+
+    def with_margin(margin: float) -> BevLM:
+        torch.manual_seed(0)  # the fixture's projector and markers
+        return BevLM(None, replace(llm, decode=replace(llm.decode, recheck_margin=margin)), packed.config)
+
+    always, never = with_margin(math.inf), with_margin(0.0)
+    for seed, question in enumerate(QUESTIONS, start=1):
+        tokens = bev_tokens(packed, seed)
+        reference = fp32.answer(fp32.prefill(tokens), question, max_new_tokens=8, min_new_tokens=8)
+        before = head.rechecks
+        a = always.answer(always.prefill(tokens), question, max_new_tokens=8, min_new_tokens=8)
+        assert head.rechecks - before == len(a.token_ids) - 1  # every step after the question's prefill
+        assert a.token_ids == reference.token_ids
+        torch.testing.assert_close(a.attention, reference.attention, rtol=0, atol=1e-6)
+        before = head.rechecks
+        never.answer(never.prefill(tokens), question, max_new_tokens=8, min_new_tokens=8)
+        assert head.rechecks == before
 
 
 def tiny_llama() -> PreTrainedModel:

@@ -287,6 +287,7 @@ class BevLM(nn.Module):
         self.tokenizer = llm.tokenizer
         self._decode_head = llm.decode.head if llm.decode is not None else None
         self._decode_step = llm.decode.step if llm.decode is not None else None
+        self._recheck_margin = llm.decode.recheck_margin if llm.decode is not None else 0.0
         self.llm.requires_grad_(False)
         self.llm.eval()
         if self.llm.config._attn_implementation != BEVLM_ATTENTION:  # sdpa plus capture, see above
@@ -624,11 +625,19 @@ class BevLM(nn.Module):
         step = self._decode_step
         for _ in range(max_new_tokens):
             capture = AttentionCapture(self.num_layers, self.bev_slice) if capture_attention else None
-            if step is not None and embeds.shape[1] == 1:  # one token: the fused 4-bit step
+            masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
+            fused = step is not None and embeds.shape[1] == 1
+            if fused:  # one token: the fused 4-bit step
                 hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
                 if capture is not None:
                     capture.rows = rows_by_layer
-            else:
+                logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
+                if self._near_tie(logits):  # the bf16 rounding could have swapped it: redo on fp32
+                    self._decode_head.rechecks += 1
+                    for layer in cache.layers:
+                        layer.crop(-1)  # the fused step's keys and values of this token
+                    fused = False
+            if not fused:
                 positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]
                 hidden = self.llm.model(
                     inputs_embeds=embeds,
@@ -637,13 +646,12 @@ class BevLM(nn.Module):
                     use_cache=True,
                     bev_capture=capture,
                 ).last_hidden_state[:, -1]  # (1, hidden)
+                if self._decode_head is not None:  # per-layer packed linears: the fp32 head's choice
+                    logits = self._decode_head.logits(hidden[0], masked)  # (V,)
+                else:
+                    logits = head(hidden)[0].float()  # (V,)
+                    logits[masked] = float("-inf")
             start += embeds.shape[1]
-            masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
-            if self._decode_head is not None:  # the packed path: the fp32 head's choice, read in bf16
-                logits = self._decode_head.logits(hidden[0], masked)  # (V,)
-            else:
-                logits = head(hidden)[0].float()  # (V,)
-                logits[masked] = float("-inf")
             next_id = int(torch.argmax(logits))
             if next_id in self._stop_ids:
                 finished = True
@@ -672,6 +680,12 @@ class BevLM(nn.Module):
             logprob=logprob,
             finished=finished,
         )
+
+    def _near_tie(self, logits: torch.Tensor) -> bool:  # (V,)
+        if self._recheck_margin <= 0:
+            return False
+        best, second = logits.topk(2).values.tolist()
+        return best - second < self._recheck_margin
 
     def score_answer(
         self,

@@ -58,6 +58,10 @@ _N_MULTIPLE = 16
 _INNER_K_TILES = 2
 # Tokens the int8 head hands to the fp32 rows; more only widen the margin the bounds have to beat.
 HEAD_CANDIDATES = 64
+# A fused step whose best two logits lie closer than this is run again on the fp32 weights (see
+# :attr:`DecodeWeights.recheck_margin`): the bf16 rounding moves SmolLM2's logits by a few hundredths,
+# enough to swap a near tie, and a swapped token changes the rest of the answer.
+RECHECK_MARGIN = 0.1
 # Rounding to bf16 (8 significant bits) moves a value by at most 2^-9 of itself. The int8 head's logit
 # for row r is sum_i bf16(x_i) q_ri s_r (exact products, fp32 accumulation), rounded to bf16. Against the
 # fp32 logit sum_i x_i w_ri it errs by at most |x| |w_r - s_r q_r| (the row's quantization error,
@@ -190,6 +194,7 @@ class DecodeHead:
         self.row_error = (w - w_int8).norm(dim=1) + _BF16_INPUT_ERROR * w_int8.norm(dim=1)  # (V,)
         self.steps = 0
         self.fallbacks = 0  # steps where the bounds could not rule out the other tokens
+        self.rechecks = 0  # steps whose near tie was decided again on the fp32 weights (BevLM.answer)
 
     @property
     def added_bytes(self) -> int:
@@ -412,6 +417,10 @@ class DecodeWeights:
     # The fused step that decodes a token (Llama-family models); None: the per-layer PackedLinear path.
     step: DecodeStep | None = field(default=None, compare=False)
     why_not_fused: str | None = None  # why there is no fused step, where there is none
+    # A fused step's choice is redone on the fp32 weights (the same KV cache) when its best two logits
+    # lie closer than this: the few steps where the bf16 rounding could swap the greedy token pay for
+    # one fp32 step each. 0: never.
+    recheck_margin: float = RECHECK_MARGIN
 
 
 def pack_for_decode(
