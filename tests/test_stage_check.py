@@ -62,12 +62,31 @@ def test_stage_check_scores_every_baseline_against_the_majority(tiny_detector, c
         assert lo <= hi
     assert report["val_questions"] > 0 and 0.0 <= report["val_yes_share"] <= 1.0
     assert report["sees"] == any(report["scores"][n]["ci_vs_majority"][0] > 0 for n in readouts)
+    assert report["llm"] is None  # a detect stage has no projector
     # --require turns "does not see" into exit 1; a folder that is no checkpoint is one line and exit 2.
     assert check_main([str(out), "--train", str(split), "--val", str(split), "--require"]) == (
         0 if report["sees"] else 1
     )
     assert check_main([str(split / "nope"), "--train", str(split), "--val", str(split)]) == 2
     assert "stage check:" in capsys.readouterr().err
+
+
+def test_stage_check_after_align_asks_the_llm_every_val_existence_question(tiny_detector, tmp_path, capsys):
+    split, detect = tiny_detector
+    aligned = tmp_path / "align"
+    argv = ["align", "--preset", "tiny", "--data", str(split), "--init", str(detect), "--steps", "1"]
+    config = detect.parent / "c.json"  # the detect stage's model config
+    assert train_main([*argv, "--config", str(config), "--out", str(aligned)]) == 0
+    capsys.readouterr()  # the training's own output
+    assert check_main([str(aligned), "--train", str(split), "--val", str(split)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    llm = report["llm"]
+    assert llm["llm"].startswith("tiny")
+    assert 0.0 <= llm["parsed_share"] <= 1.0
+    # An unparsed answer counts as wrong, so no more can be right than were parsed.
+    assert llm["score"]["accuracy"] <= llm["parsed_share"]
+    lo, hi = llm["score"]["ci_vs_majority"]
+    assert lo <= hi
 
 
 def test_sees_needs_an_interval_above_zero() -> None:
@@ -77,6 +96,6 @@ def test_sees_needs_an_interval_above_zero() -> None:
             "probe": BaselineScore(0.7, 0.5, (lo, lo + 0.1)),
             "detection": BaselineScore(0.6, 0.2, (-0.05, 0.05)),
         }
-        return StageCheck("c", 10, 2, 0.5, 10, 2, scores, {}, 1.0)
+        return StageCheck("c", 10, 2, 0.5, 10, 2, scores, {}, None, 1.0)
 
     assert check(0.01).sees and not check(0.0).sees

@@ -8,8 +8,13 @@ to read, so align should not start on it.
 
     python -m model.eval.stage_check runs/detect --train data/train --val data/val [--require]
 
-Prints one JSON object: per baseline, val accuracy, yes-recall and the 95 % interval of (baseline −
-majority), resampling whole key frames. ``--require`` exits 1 unless some readout has an interval
+After align the question is whether the LLM reads it. An artifact with a projector (align, distill, the
+shipped checkpoints) is also asked every val existence question through its LLM on the fp32 path, as
+the evaluation asks them (greedy, a few new tokens, the first word parsed; an unparsed answer is
+wrong): the ``llm`` entry.
+
+Prints one JSON object: per baseline (and the LLM), val accuracy, yes-recall and the 95 % interval of
+(baseline − majority), resampling whole key frames. ``--require`` exits 1 unless some readout has an interval
 above 0 (the gate ``scripts/train_shipped.sh`` applies before align). Exit 2: bad
 arguments or data.
 """
@@ -28,17 +33,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.assemble import DetectorModel, ModelLoadError, load_detector
+from model.assemble import DetectorModel, ModelLoadError, load_bevlm, load_detector, saved_llm_name
 from model.config import ConfigError
+from model.data.answers import parse_yes_no
 from model.data.drivelm import load_drivelm
 from model.data.sample import DataError
 from model.data.split import TrainSplit, spread
 from model.eval.baselines import ProbeConfig
 from model.eval.detection import detector_bev
 from model.eval.existence import ExistenceQuestion, collect_existence_questions
+from model.eval.options import Caps
 from model.eval.qa_eval import Baseline, SampleFeatures, fit_baselines, predict_baselines, sample_features
 from model.eval.tables import paired_difference_ci
-from model.lm.checkpoint import CheckpointError
+from model.lm.bevlm import BevPrefix
+from model.lm.checkpoint import CheckpointError, read_checkpoint_info
+from model.lm.llm import llm_spec_from_arg, load_llm
 
 
 @dataclass(frozen=True)
@@ -46,6 +55,15 @@ class BaselineScore:
     accuracy: float
     yes_recall: float | None  # None when val has no "yes" question
     ci_vs_majority: tuple[float, float] | None  # None for the majority class itself
+
+
+@dataclass(frozen=True)
+class LlmScore:
+    """The artifact's own LLM on the val existence questions."""
+
+    llm: str
+    score: BaselineScore
+    parsed_share: float  # answers whose first word is a yes or a no
 
 
 @dataclass(frozen=True)
@@ -58,6 +76,7 @@ class StageCheck:
     train_frames: int
     scores: dict[str, BaselineScore]  # Baseline.value -> its val score
     train_accuracy: dict[str, float]
+    llm: LlmScore | None  # None: the artifact has no projector (a detect stage)
     seconds: float
 
     @property
@@ -97,8 +116,42 @@ def _score(
     )
 
 
+def _llm_score(
+    checkpoint: Path,
+    detector: DetectorModel,
+    val: TrainSplit,
+    questions: Sequence[ExistenceQuestion],
+    majority: Sequence[bool],
+    max_new_tokens: int,
+) -> LlmScore | None:
+    """The artifact's LLM answering ``questions``, or None when the artifact has no projector."""
+    info = read_checkpoint_info(checkpoint)
+    if "projector" not in info.modules:
+        return None
+    vm = load_bevlm("checkpoint", checkpoint, load_llm(llm_spec_from_arg(saved_llm_name(info))))
+    bev_of = detector_bev(detector, val)
+    by_token = {item.token: item for item in val.items}
+    prefixes: dict[str, BevPrefix] = {}
+    parsed: list[bool | None] = []
+    with torch.no_grad():
+        for q in questions:
+            token = q.sample_token
+            if token not in prefixes:
+                prefixes[token] = vm.model.prefill(vm.model.tokens(bev_of(by_token[token])))
+            reply = vm.model.answer(prefixes[token], q.question, max_new_tokens, capture_attention=False)
+            parsed.append(parse_yes_no(reply.text))
+    # An unparsed answer is wrong: the guess that is not the truth.
+    guesses = [p if p is not None else not q.answer for p, q in zip(parsed, questions, strict=True)]
+    share = sum(p is not None for p in parsed) / len(parsed)
+    return LlmScore(vm.model.llm_info.name, _score(guesses, questions, majority), share)
+
+
 def stage_check(
-    checkpoint: Path, train: TrainSplit, val: TrainSplit, max_train_frames: int = 60
+    checkpoint: Path,
+    train: TrainSplit,
+    val: TrainSplit,
+    max_train_frames: int = 60,
+    llm_new_tokens: int = Caps().yes_no_tokens,
 ) -> StageCheck:
     """Fit the baselines on up to ``max_train_frames`` evenly spread training key frames and score them on
     every existence question of ``val``."""
@@ -133,13 +186,16 @@ def stage_check(
             for b, g in guesses.items()
         },
         train_accuracy={b.value: a for b, a in fit.train_accuracy.items()},
+        llm=_llm_score(checkpoint, detector, val, val_q, majority, llm_new_tokens),
         seconds=time.perf_counter() - start,
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Existence baselines of one detector artifact on val.")
-    parser.add_argument("checkpoint", type=Path, help="any stage's artifact holding encoder + detection")
+    parser.add_argument(
+        "checkpoint", type=Path, help="a stage's artifact with encoder + detection (and a projector: the LLM)"
+    )
     parser.add_argument("--train", type=Path, required=True, help="the split the baselines are fitted on")
     parser.add_argument("--val", type=Path, required=True, help="the split they are scored on")
     parser.add_argument("--max-train-frames", type=int, default=60)
