@@ -14,6 +14,10 @@ from pathlib import Path
 
 from model.eval.results_json import PIPELINE_FILE
 
+# The stage check of the checkpoint itself, its LLM included (`python -m model.eval.stage_check
+# checkpoints/M --train data/train --val data/val > checkpoints/M/llm_check.json`).
+LLM_CHECK_FILE = "llm_check.json"
+
 
 def _stage_rows(chain: list[dict]) -> list[str]:
     rows = ["| stage | items | steps × batch | samples/s | wall | machine |", "|" + " --- |" * 6]
@@ -155,13 +159,20 @@ def _pipeline_wall(directory: Path) -> list[str]:
     return [text, ""]
 
 
-def _stage_check(directory: Path) -> list[str]:
-    """The gate before align (``python -m model.eval.stage_check``) as the pipeline recorded it."""
-    check = _record(directory, "stage_check.json")
-    if check is None:
-        return []
+def _score_row(name: str, score: dict, train_accuracy: float | None) -> str:
+    ci = score.get("ci_vs_majority")
+    interval = "" if ci is None else f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
+    train = "" if train_accuracy is None else f"{100 * train_accuracy:.1f} %"
+    return (
+        f"| {name} | {100 * score['accuracy']:.1f} % | {_figure(score.get('yes_recall'))} | {interval} "
+        f"| {train} |"
+    )
+
+
+def _check_rows(check: dict, heading: str) -> list[str]:
+    """A ``python -m model.eval.stage_check`` record: its readouts and, after align, the LLM."""
     rows = [
-        "## Stage check before align (does the detect stage's BEV see?)",
+        heading,
         "",
         f"{check['val_questions']} val existence questions on {check['val_frames']} key frames; the "
         f"baselines fitted on {check['train_frames']} train key frames. Sees: **{check['sees']}**.",
@@ -170,13 +181,25 @@ def _stage_check(directory: Path) -> list[str]:
         "| --- | --- | --- | --- | --- |",
     ]
     for name, score in check["scores"].items():
-        ci = score.get("ci_vs_majority")
-        interval = "" if ci is None else f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]"
-        rows.append(
-            f"| {name} | {100 * score['accuracy']:.1f} % | {_figure(score.get('yes_recall'))} | {interval} "
-            f"| {100 * check['train_accuracy'].get(name, float('nan')):.1f} % |"
-        )
+        rows.append(_score_row(name, score, check["train_accuracy"].get(name, float("nan"))))
+    llm = check.get("llm")
+    if llm is not None:
+        rows.append(_score_row(f"LLM ({llm['llm']})", llm["score"], None))
+        rows += ["", f"The LLM's answers parsed as yes or no: {100 * llm['parsed_share']:.1f} %."]
     return [*rows, ""]
+
+
+def _stage_check(directory: Path) -> list[str]:
+    """The gate before align as the pipeline recorded it, and the check of this checkpoint's own LLM
+    (``llm_check.json``, written by ``python -m model.eval.stage_check`` on the checkpoint) where run."""
+    rows = []
+    gate = _record(directory, "stage_check.json")
+    if gate is not None:
+        rows += _check_rows(gate, "## Stage check before align (does the detect stage's BEV see?)")
+    own = _record(directory, LLM_CHECK_FILE)
+    if own is not None:
+        rows += _check_rows(own, "## Stage check of this checkpoint (does its LLM read its BEV?)")
+    return rows
 
 
 def _figure(value: float | None) -> str:

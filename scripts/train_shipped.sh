@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-TRAIN_SCENES=${TRAIN_SCENES:-12}
+TRAIN_SCENES=${TRAIN_SCENES:-20}
 CONFIG=${CONFIG:-checkpoints/train_config.json}
 export OMP_WAIT_POLICY=PASSIVE
 # The pipeline's wall time, summed over its sittings (a rerun after a kill continues the sum), goes to

@@ -70,6 +70,15 @@ def test_optional_records_come_and_go_with_their_files(tmp_path):
     assert "| probe | 75.0 % | 0.100 | [-3.0, +7.0] | 97.0 % |" in card and "Sees: **False**" in card
     assert "| detect | 140 | 10 min | 0.012 | 0.030 |  |" in card
     assert "![learning curve]" not in card  # no PNG beside it: no broken image link
+    assert "## Stage check of this checkpoint" not in card
+    check = json.loads((card_dir / "stage_check.json").read_text())
+    llm = {"llm": "SmolLM2", "score": {"accuracy": 0.8, "yes_recall": 0.7, "ci_vs_majority": [0.01, 0.08]}}
+    (card_dir / "llm_check.json").write_text(json.dumps(check | {"llm": llm | {"parsed_share": 1.0}}))
+    assert main([str(card_dir)]) == 0
+    card = (card_dir / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert "## Stage check of this checkpoint (does its LLM read its BEV?)" in card
+    assert "| LLM (SmolLM2) | 80.0 % | 0.700 | [+1.0, +8.0] |  |" in card
+    assert "parsed as yes or no: 100.0 %" in card
 
 
 def test_bev_augmentation_is_named_beside_the_paper(tmp_path):
