@@ -7,6 +7,12 @@ PY=.venv/bin/python
 TRAIN_SCENES=${TRAIN_SCENES:-20}
 CONFIG=${CONFIG:-checkpoints/train_config.json}
 export OMP_WAIT_POLICY=PASSIVE
+# glibc's default returns freed activations to the kernel after every step and faults them back in on the
+# next: in a detect step on 2 cores that was 1.3 M minor faults and about a third of the CPU time in the
+# kernel. Keeping up to 32 MB blocks on the heap and not trimming it cut a detect sample from 1.70 s to
+# 1.22 s (median of 6, two interleaved pairs; faults 1.34 M -> 0.13 M). The server sets the opposite
+# (app/heap.py): it returns memory to the system because it idles between questions.
+export MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 # The pipeline's wall time, summed over its sittings (a rerun after a kill continues the sum), goes to
 # checkpoints/distilled/pipeline.json at the end. It is tallied after each step, so a kill loses at
 # most the step it interrupted.
