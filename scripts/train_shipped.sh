@@ -6,6 +6,8 @@ cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 TRAIN_SCENES=${TRAIN_SCENES:-20}
 CONFIG=${CONFIG:-checkpoints/train_config.json}
+# Where the pair goes: checkpoints/ ships it; SHIP=checkpoints/candidate keeps the evaluated pair beside it.
+SHIP=${SHIP:-checkpoints}
 export OMP_WAIT_POLICY=PASSIVE
 # glibc's default returns freed activations to the kernel after every step and faults them back in on the
 # next: in a detect step on 2 cores that was 1.3 M minor faults and about a third of the CPU time in the
@@ -14,7 +16,7 @@ export OMP_WAIT_POLICY=PASSIVE
 # (app/heap.py): it returns memory to the system because it idles between questions.
 export MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
 # The pipeline's wall time, summed over its sittings (a rerun after a kill continues the sum), goes to
-# checkpoints/distilled/pipeline.json at the end. It is tallied after each step, so a kill loses at
+# $SHIP/distilled/pipeline.json at the end. It is tallied after each step, so a kill loses at
 # most the step it interrupted.
 mkdir -p runs
 WALL=runs/pipeline_wall_s
@@ -30,14 +32,22 @@ tally() {
 [ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val
 tally
 D="--data data/train --val data/val --config $CONFIG"
-stage() {  # stage NAME OUT [ARGS...]: skip when OUT already holds a finished artifact
-  local name=$1 out=$2; shift 2
-  if [ -f "$out/model.safetensors" ] && [ ! -d "$out/train_state" ]; then echo "$name: $out done"; return; fi
+stage() {  # stage NAME OUT INIT: skip when OUT already holds an artifact finished after INIT's
+  local name=$1 out=$2 init=$3 args=()
+  [ -n "$init" ] && args=(--init "$init")
+  if [ -f "$out/model.safetensors" ] && [ ! -d "$out/train_state" ]; then
+    if [ -z "$init" ] || [ "$out/model.safetensors" -nt "$init/model.safetensors" ]; then
+      echo "$name: $out done"; return
+    fi
+    # An artifact older than its init (the committed pair in a fresh clone): this run replaces it.
+    echo "$name: $out predates $init; training it again"
+    rm -rf "$out"
+  fi
   resume=""; [ -d "$out" ] && resume="--resume"
-  $PY -m model.train "$name" $D --out "$out" $resume "$@"
+  $PY -m model.train "$name" $D --out "$out" $resume "${args[@]}"
   tally
 }
-stage detect runs/detect
+stage detect runs/detect ""
 # The gate before align: the BEV must already hold what the existence questions ask (the probe, the
 # detection rule or the occupancy readout above the majority class on val), or the LLM has nothing to
 # read. STAGE_CHECK=warn records the check and goes on.
@@ -53,23 +63,23 @@ if [ ! -f runs/detect/stage_check.json ]; then
   mv runs/detect/stage_check.tmp runs/detect/stage_check.json
   tally
 fi
-stage align runs/align --init runs/detect
-stage distill runs/distill --init runs/align
-stage plan checkpoints/baseline --init runs/align
-stage plan checkpoints/distilled --init runs/distill
+stage align runs/align runs/detect
+stage distill runs/distill runs/align
+stage plan "$SHIP/baseline" runs/align
+stage plan "$SHIP/distilled" runs/distill
 # The learning curve (devkit mAP / NDS of every snapshot and stage artifact against training time) for
 # the model card; it needs nuscenes-devkit's venv (scripts/setup_devkit.sh).
 if [ -x .venv-devkit/bin/python ]; then
   $PY scripts/learning_curve.py runs/detect runs/align runs/distill --val data/val \
-    --out checkpoints/distilled/learning_curve.json --png checkpoints/distilled/learning_curve.png
+    --out "$SHIP/distilled/learning_curve.json" --png "$SHIP/distilled/learning_curve.png"
 else
   echo "learning curve skipped: run scripts/setup_devkit.sh, then scripts/learning_curve.py" >&2
 fi
 tally
-$PY - "$(cat $WALL)" <<'PY'
+$PY - "$(cat $WALL)" "$SHIP" <<'PY'
 import json, sys
 from pathlib import Path
-Path("checkpoints/distilled/pipeline.json").write_text(json.dumps({"wall_s": float(sys.argv[1])}) + "\n")
+Path(sys.argv[2], "distilled", "pipeline.json").write_text(json.dumps({"wall_s": float(sys.argv[1])}) + "\n")
 PY
-cp runs/detect/stage_check.json checkpoints/distilled/stage_check.json
-$PY scripts/model_card.py checkpoints/baseline checkpoints/distilled
+cp runs/detect/stage_check.json "$SHIP/distilled/stage_check.json"
+$PY scripts/model_card.py "$SHIP/baseline" "$SHIP/distilled"
