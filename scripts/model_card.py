@@ -90,6 +90,9 @@ def _additions(config: dict) -> list[str]:
             out.append(f"- {stage}: the answer loss averaged per QA, not per token")
         if section.get("balance_yes_no", False):
             out.append(f"- {stage}: as many Yes as No answers among each sample's yes/no QA")
+        if section.get("existence_only", False):
+            every = " (all of a key frame's)" if section.get("max_qa_per_sample") is None else ""
+            out.append(f"- {stage}: trained on the existence questions only{every}")
     encoder = config["model"]["encoder"]
     if config.get("detect", {}).get("depth_weight", 0.0) > 0 and encoder.get("depth_bins", 0) > 0:
         weighted = encoder.get("depth_weighted_sca", False)
