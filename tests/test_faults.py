@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -365,10 +366,12 @@ def test_training_killed_at_random_moments_resumes_to_the_same_weights(world_spl
             cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         trials.append(Trial(name, out, moment_for(name, out), proc))
-    # Meanwhile, the reference.
+    # Watched while the reference trains beside them: a trial that ended unwatched would miss its moment.
+    watcher = threading.Thread(target=kill_at_moments, args=(trials,), daemon=True)
+    watcher.start()
     assert train_main(train_args(world_split, tmp_path / "straight", config)) == 0
     expected = load_file(tmp_path / "straight" / "model.safetensors")
-    kill_at_moments(trials)
+    watcher.join()
 
     for trial in trials:
         name, out = trial.name, trial.out
