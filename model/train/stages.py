@@ -349,7 +349,7 @@ class _QAStage(_StageBase):
 
     def _qa_items(self, split: TrainSplit) -> list[SplitItem]:
         items = [item for item in split.with_qa(self.categories) if self._pairs(item)]
-        if not items:
+        if not items and self.existence_only:
             raise ConfigError(f"{self.name}: no sample of {split.root} has an existence question")
         return items
 
