@@ -26,7 +26,7 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,12 +90,20 @@ class StageCheck:
         )
 
 
-def _features(detector: DetectorModel, split: TrainSplit, tokens: Sequence[str]) -> dict[str, SampleFeatures]:
+def _bevs(detector: DetectorModel, split: TrainSplit, tokens: Sequence[str]) -> dict[str, torch.Tensor]:
+    """The detector's BEV of each key frame in ``tokens``, encoded once for the baselines and the LLM."""
     bev_of = detector_bev(detector, split)
-    grid = detector.model.encoder.grid
     by_token = {item.token: item for item in split.items}
     with torch.no_grad():
-        return {t: sample_features(bev_of(by_token[t]), split.sample(t), detector.head, grid) for t in tokens}
+        return {t: bev_of(by_token[t]) for t in tokens}
+
+
+def _features(
+    detector: DetectorModel, split: TrainSplit, bevs: Mapping[str, torch.Tensor]
+) -> dict[str, SampleFeatures]:
+    grid = detector.model.encoder.grid
+    with torch.no_grad():
+        return {t: sample_features(bev, split.sample(t), detector.head, grid) for t, bev in bevs.items()}
 
 
 def _score(
@@ -118,8 +126,7 @@ def _score(
 
 def _llm_score(
     checkpoint: Path,
-    detector: DetectorModel,
-    val: TrainSplit,
+    val_bevs: Mapping[str, torch.Tensor],
     questions: Sequence[ExistenceQuestion],
     majority: Sequence[bool],
     max_new_tokens: int,
@@ -129,15 +136,13 @@ def _llm_score(
     if "projector" not in info.modules:
         return None
     vm = load_bevlm("checkpoint", checkpoint, load_llm(llm_spec_from_arg(saved_llm_name(info))))
-    bev_of = detector_bev(detector, val)
-    by_token = {item.token: item for item in val.items}
     prefixes: dict[str, BevPrefix] = {}
     parsed: list[bool | None] = []
     with torch.no_grad():
         for q in questions:
             token = q.sample_token
             if token not in prefixes:
-                prefixes[token] = vm.model.prefill(vm.model.tokens(bev_of(by_token[token])))
+                prefixes[token] = vm.model.prefill(vm.model.tokens(val_bevs[token]))
             reply = vm.model.answer(prefixes[token], q.question, max_new_tokens, capture_attention=False)
             parsed.append(parse_yes_no(reply.text))
     # An unparsed answer is wrong: the guess that is not the truth.
@@ -171,8 +176,11 @@ def stage_check(
     if not train_q or not val_q:
         raise DataError("the stage check needs existence questions in both splits")
     val_tokens = sorted({q.sample_token for q in val_q})
-    fit = fit_baselines(train_q, _features(detector, train, train_tokens), ProbeConfig())
-    guesses = predict_baselines(fit, val_q, _features(detector, val, val_tokens))
+    fit = fit_baselines(
+        train_q, _features(detector, train, _bevs(detector, train, train_tokens)), ProbeConfig()
+    )
+    val_bevs = _bevs(detector, val, val_tokens)
+    guesses = predict_baselines(fit, val_q, _features(detector, val, val_bevs))
     majority = guesses[Baseline.MAJORITY]
     return StageCheck(
         checkpoint=str(checkpoint),
@@ -186,7 +194,7 @@ def stage_check(
             for b, g in guesses.items()
         },
         train_accuracy={b.value: a for b, a in fit.train_accuracy.items()},
-        llm=_llm_score(checkpoint, detector, val, val_q, majority, llm_new_tokens),
+        llm=_llm_score(checkpoint, val_bevs, val_q, majority, llm_new_tokens),
         seconds=time.perf_counter() - start,
     )
 
