@@ -4,7 +4,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-TRAIN_SCENES=${TRAIN_SCENES:-20}
+# 80 scenes of 5 s: as many key frames (800) as 20 scenes of 20 s, so every stage costs the same, but four
+# times the scenes. On the shipped detect stage's BEV, existence-only align on them answered 82.5 % of the
+# val existence questions (+1.9 to +10.0 points over the majority) against 76.2 % (-3.8 to +3.1) on
+# 20 x 20 s: consecutive key frames of one scene teach little that the next scene needs. The shipped pair
+# was trained with TRAIN_SCENES=20 TRAIN_SECONDS=20.
+TRAIN_SCENES=${TRAIN_SCENES:-80}
+TRAIN_SECONDS=${TRAIN_SECONDS:-5}
 CONFIG=${CONFIG:-checkpoints/train_config.json}
 # Where the pair goes: checkpoints/ ships it; SHIP=checkpoints/candidate keeps the evaluated pair beside it.
 SHIP=${SHIP:-checkpoints}
@@ -27,7 +33,17 @@ tally() {
   echo $(( $(cat $WALL) + now - SINCE )) > $WALL.tmp && mv $WALL.tmp $WALL
   SINCE=$now
 }
-[ -d data/train/v1.0-train ] || $PY -m model.data.world --out data/train --split train --scenes "$TRAIN_SCENES"
+if [ -d data/train/v1.0-train ]; then
+  # A train split generated for another recipe would be trained on silently; say so and stop instead.
+  have=$($PY -c 'import json; w = json.load(open("data/train/world_train.json")); print(w["scenes"], float(w["seconds"]))')
+  if [ "$have" != "$TRAIN_SCENES $(printf '%.1f' "$TRAIN_SECONDS")" ]; then
+    echo "data/train holds $have (scenes, seconds); this run wants $TRAIN_SCENES scenes of $TRAIN_SECONDS s:" \
+      "move data/train away (it is generated again) or set TRAIN_SCENES and TRAIN_SECONDS" >&2
+    exit 2
+  fi
+else
+  $PY -m model.data.world --out data/train --split train --scenes "$TRAIN_SCENES" --seconds "$TRAIN_SECONDS"
+fi
 # Val: the split's default, four 5 s scenes (every detection class within the devkit's ranges).
 [ -d data/val/v1.0-val ] || $PY -m model.data.world --out data/val --split val
 tally
