@@ -291,6 +291,7 @@ def main() -> None:
     rechecks = head.rechecks - rechecks0
     # Steps whose near tie was decided again on the fp32 weights (a redone step reads the head twice).
     out["recheck_margin"] = llm.decode.recheck_margin
+    out["decode_threads"] = llm.decode.threads
     out["recheck_share"] = rechecks / max(1, head.steps - steps0 - rechecks)
     # The same answers without the recheck: what it buys.
     llm_no_recheck = replace(llm, decode=replace(llm.decode, recheck_margin=0.0))

@@ -31,6 +31,7 @@ from model.lm.packed import (
     Int4Groups,
     PackedLinear,
     PackedMatrix,
+    at_most_threads,
     pack_for_decode,
 )
 from model.lm.projector import ProjectorConfig
@@ -508,3 +509,56 @@ def test_bench_names_why_llamacpp_was_not_measured(tmp_path):
     assert missing["llamacpp_tokens_per_s"] is None and "setup_llamacpp.sh" in missing["llamacpp_reason"]
     without = llamacpp_figures(Path(sys.executable), threads=2, repeats=1)  # the suite's venv has none
     assert without["llamacpp_tokens_per_s"] is None and "does not import" in without["llamacpp_reason"]
+
+
+def test_at_most_threads_lowers_and_restores_but_never_raises():
+    before = torch.get_num_threads()  # 1: the module's fixture
+    torch.set_num_threads(2)
+    try:
+        with at_most_threads(1):
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError), at_most_threads(1):
+            raise RuntimeError("a failing step")
+        assert torch.get_num_threads() == 2
+        with at_most_threads(4):
+            assert torch.get_num_threads() == 2
+        with at_most_threads(None):
+            assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_fused_steps_run_on_the_decode_threads_and_answer_as_on_the_callers(tiny_pair):
+    """A caller on two threads: every fused step runs on ``DecodeWeights.threads`` (one), the question's
+    prefill on two, and the answer is the one decoded on the caller's two threads throughout."""
+    packed, _ = tiny_pair
+    llm = packed.llm_info
+    seen: list[int] = []
+    step = llm.decode.step
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return step(*args, **kwargs)
+
+    def with_threads(threads: int | None) -> BevLM:
+        torch.manual_seed(0)  # the fixture's projector and markers
+        model = BevLM(None, replace(llm, decode=replace(llm.decode, threads=threads)), packed.config)
+        model._decode_step = spy
+        return model
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        one, callers = with_threads(1), with_threads(None)
+        tokens = bev_tokens(packed, 1)
+        a = one.answer(one.prefill(tokens), QUESTIONS[0], max_new_tokens=6, min_new_tokens=6)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+        seen.clear()
+        b = callers.answer(callers.prefill(tokens), QUESTIONS[0], max_new_tokens=6, min_new_tokens=6)
+        assert seen and set(seen) == {2}
+        assert a.token_ids == b.token_ids
+        torch.testing.assert_close(a.attention, b.attention, rtol=0, atol=1e-6)
+    finally:
+        torch.set_num_threads(before)

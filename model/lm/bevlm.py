@@ -41,6 +41,7 @@ from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 from model.bev.image_tokens import ImageTokenConfig, ImageTokenizer
 from model.data.sample import CAMERA_NAMES
 from model.lm.llm import LoadedLlm
+from model.lm.packed import at_most_threads
 from model.lm.projector import MlpProjector, ProjectorConfig, TokenDownsampler, TokenSource, grid_to_tokens
 
 BEV_OPEN = "<bev>"
@@ -288,6 +289,7 @@ class BevLM(nn.Module):
         self._decode_head = llm.decode.head if llm.decode is not None else None
         self._decode_step = llm.decode.step if llm.decode is not None else None
         self._recheck_margin = llm.decode.recheck_margin if llm.decode is not None else 0.0
+        self._decode_threads = llm.decode.threads if llm.decode is not None else None
         self.llm.requires_grad_(False)
         self.llm.eval()
         if self.llm.config._attn_implementation != BEVLM_ATTENTION:  # sdpa plus capture, see above
@@ -628,10 +630,11 @@ class BevLM(nn.Module):
             masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
             fused = step is not None and embeds.shape[1] == 1
             if fused:  # one token: the fused 4-bit step
-                hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
+                with at_most_threads(self._decode_threads):
+                    hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
+                    logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
                 if capture is not None:
                     capture.rows = rows_by_layer
-                logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
                 if self._near_tie(logits):  # the bf16 rounding could have swapped it: redo on fp32
                     self._decode_head.rechecks += 1
                     for layer in cache.layers:

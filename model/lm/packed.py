@@ -41,7 +41,8 @@ is therefore the fp32 head's.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import torch
@@ -62,6 +63,13 @@ HEAD_CANDIDATES = 64
 # :attr:`DecodeWeights.recheck_margin`): the bf16 rounding moves SmolLM2's logits by a few hundredths,
 # enough to swap a near tie, and a swapped token changes the rest of the answer.
 RECHECK_MARGIN = 0.1
+# Threads a fused decoding step runs on (fewer than the caller's only). A step is a few hundred small
+# operations, and under OMP_WAIT_POLICY=PASSIVE (the server's and the benches' setting, so that an idle
+# server does not spin) each parallel region wakes the sleeping second thread and waits for it: on a
+# 2-core machine the step decoded 44.9 tokens/s on one thread against 24.4 on two
+# (``bench/qa_latency.py --threads 1`` / ``--threads 2`` one after the other, quiet), while prefill keeps
+# the caller's threads, where two win (625 BEV tokens: 1.32 s against 1.99 s).
+DECODE_THREADS = 1
 # Rounding to bf16 (8 significant bits) moves a value by at most 2^-9 of itself. The int8 head's logit
 # for row r is sum_i bf16(x_i) q_ri s_r (exact products, fp32 accumulation), rounded to bf16. Against the
 # fp32 logit sum_i x_i w_ri it errs by at most |x| |w_r - s_r q_r| (the row's quantization error,
@@ -421,6 +429,22 @@ class DecodeWeights:
     # lie closer than this: the few steps where the bf16 rounding could swap the greedy token pay for
     # one fp32 step each. 0: never.
     recheck_margin: float = RECHECK_MARGIN
+    # Threads a fused step runs on, at most the caller's (see :data:`DECODE_THREADS`); None: the caller's.
+    threads: int | None = DECODE_THREADS
+
+
+@contextmanager
+def at_most_threads(n: int | None) -> Iterator[None]:
+    """torch's intra-op threads lowered to ``n`` inside the block (never raised), then restored."""
+    before = torch.get_num_threads()
+    if n is None or n >= before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def pack_for_decode(
