@@ -56,10 +56,17 @@ def _distillation_delta(chain: list[dict]) -> list[str]:
     return [*rows, ""]
 
 
-def _scene_count(dataroot: str | None, version: str) -> str:
-    """Scenes of the split a run used, read from its table: the script's default may be overridden."""
-    table = Path(dataroot or "") / version / "scene.json"
-    return str(len(json.loads(table.read_text(encoding="utf-8")))) if table.is_file() else "N"
+def _world_args(dataroot: str | None, version: str) -> str:
+    """``--scenes`` (and ``--seconds``) of the split a run used, read from the data on disk: the script's
+    defaults may be overridden. The scene table gives the count; the generator's ``world_<split>.json``
+    the scene length (absent for data the generator did not write)."""
+    root = Path(dataroot or "")
+    table = root / version / "scene.json"
+    args = f"--scenes {len(json.loads(table.read_text(encoding='utf-8')))}" if table.is_file() else "--scenes N"
+    worlds = sorted(root.glob("world_*.json")) if dataroot else []
+    if table.is_file() and len(worlds) == 1:
+        args += f" --seconds {json.loads(worlds[0].read_text(encoding='utf-8'))['seconds']:g}"
+    return args
 
 
 def _budget(config: dict) -> str:
@@ -214,8 +221,8 @@ def model_card(directory: Path) -> str:
     prov = config["config"]["provenance"]
     chain = [*prov.get("chain", []), {k: v for k, v in prov.items() if k != "chain"}]
     total_min = sum(s["wall_s"] for s in chain) / 60
-    train_scenes = _scene_count(prov["data"], prov["version"])
-    val_scenes = _scene_count(prov.get("val_data"), "v1.0-val")
+    train_args = _world_args(prov["data"], prov["version"])
+    val_args = _world_args(prov.get("val_data"), "v1.0-val")
     llm = config["llm"]
     lines = [
         f"# {directory.name}",
@@ -232,10 +239,10 @@ def model_card(directory: Path) -> str:
         "```",
         "",
         "`bash scripts/train_shipped.sh` runs the whole chain, including the data generation "
-        f"(`python -m model.data.world --out {prov['data']} --split train --scenes {train_scenes}`, "
-        f"`--out {prov.get('val_data')} --split val --scenes {val_scenes}`).",
+        f"(`python -m model.data.world --out {prov['data']} --split train {train_args}`, "
+        f"`--out {prov.get('val_data')} --split val {val_args}`).",
         "",
-        f"## Data and time (total wall {total_min:.0f} min)",
+        f"## Data and time (the stages' wall: {total_min:.0f} min)",
         "",
         *_pipeline_wall(directory),
         f"Train: `{prov['data']}` ({prov['version']}, QA `{prov['drivelm']}`); "

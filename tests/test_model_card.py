@@ -19,9 +19,9 @@ CARDS = sorted(p.parent for p in (REPO / "checkpoints").glob("**/MODEL_CARD.md")
 
 
 def _without_scene_counts(card: str) -> str:
-    """The card's data-generation command reads the scene counts off the training data on disk
-    (``N`` where it is absent, as in a fresh clone); everything else comes from the checkpoint."""
-    return re.sub(r"--scenes (\d+|N)", "--scenes N", card)
+    """The card's data-generation command reads the scene counts and lengths off the training data on
+    disk (``N`` where it is absent, as in a fresh clone); everything else comes from the checkpoint."""
+    return re.sub(r"--scenes (\d+|N)( --seconds [\d.]+)?", "--scenes N", card)
 
 
 @pytest.mark.parametrize("directory", CARDS, ids=lambda p: str(p.relative_to(REPO)))
