@@ -62,9 +62,11 @@ def _world_args(dataroot: str | None, version: str) -> str:
     the scene length (absent for data the generator did not write)."""
     root = Path(dataroot or "")
     table = root / version / "scene.json"
-    args = f"--scenes {len(json.loads(table.read_text(encoding='utf-8')))}" if table.is_file() else "--scenes N"
+    if not table.is_file():
+        return "--scenes N"
+    args = f"--scenes {len(json.loads(table.read_text(encoding='utf-8')))}"
     worlds = sorted(root.glob("world_*.json")) if dataroot else []
-    if table.is_file() and len(worlds) == 1:
+    if len(worlds) == 1:
         args += f" --seconds {json.loads(worlds[0].read_text(encoding='utf-8'))['seconds']:g}"
     return args
 
