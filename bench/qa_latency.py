@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import os
 
+# The caller's setting, before the default below: llama.cpp runs with the caller's, not the bench's.
+CALLER_OMP_WAIT_POLICY = os.environ.get("OMP_WAIT_POLICY")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # read when the OpenMP runtime loads, with torch
 
 import argparse  # noqa: E402
@@ -154,11 +156,19 @@ def llamacpp_figures(python: Path, threads: int, repeats: int) -> dict[str, obje
         script = REPO / "bench" / "llamacpp_decode.py"
         cmd = [str(python), str(script), "--gguf", str(smollm2_gguf_path()), "--threads", str(threads)]
         cmd += ["--repeats", str(repeats), "--json-out", str(json_path)]
-        run = subprocess.run(cmd, capture_output=True, text=True)
+        # llama.cpp's CPU backend is OpenMP too, and OMP_WAIT_POLICY=PASSIVE (this bench's default for
+        # torch) made it decode 37 instead of 106 tokens/s on 2 threads here: it runs as a user runs it,
+        # with the wait policy the caller gave (none: the OpenMP runtime's own).
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if CALLER_OMP_WAIT_POLICY is not None:
+            env["OMP_WAIT_POLICY"] = CALLER_OMP_WAIT_POLICY
+        run = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if run.returncode != 0 or not json_path.is_file():
             why = (run.stderr.strip().splitlines() or ["no error text"])[-1]
             return null | {"llamacpp_reason": f"bench/llamacpp_decode.py failed ({run.returncode}): {why}"}
-        return json.loads(json_path.read_text()) | {"llamacpp_reason": None}
+        policy = CALLER_OMP_WAIT_POLICY or "unset (the OpenMP runtime's default)"
+        figures = json.loads(json_path.read_text())
+        return figures | {"llamacpp_reason": None, "llamacpp_omp_wait_policy": policy}
 
 
 def main() -> None:

@@ -511,6 +511,29 @@ def test_bench_names_why_llamacpp_was_not_measured(tmp_path):
     assert without["llamacpp_tokens_per_s"] is None and "does not import" in without["llamacpp_reason"]
 
 
+def test_bench_runs_llamacpp_with_the_callers_wait_policy_not_its_own(tmp_path, monkeypatch):
+    # The bench sets OMP_WAIT_POLICY=PASSIVE for torch; llama.cpp is OpenMP too and must not inherit it.
+    sys.path.insert(0, str(REPO / "bench"))
+    import qa_latency
+
+    fake = tmp_path / "python"  # stands in for .venv-llamacpp's python: records the policy it was given
+    fake.write_text(
+        "#!/usr/bin/env bash\n"
+        '[ "$1" = -c ] && exit 0\n'
+        'while [ $# -gt 0 ]; do [ "$1" = --json-out ] && out=$2; shift; done\n'
+        'echo "{\\"llamacpp_tokens_per_s\\": 1.0, \\"seen\\": \\"${OMP_WAIT_POLICY-unset}\\"}" > "$out"\n'
+    )
+    fake.chmod(0o755)
+    monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
+    monkeypatch.setattr(qa_latency, "CALLER_OMP_WAIT_POLICY", None)
+    unset = qa_latency.llamacpp_figures(fake, threads=2, repeats=1)
+    assert unset["seen"] == "unset" and unset["llamacpp_reason"] is None
+    assert unset["llamacpp_omp_wait_policy"].startswith("unset")
+    monkeypatch.setattr(qa_latency, "CALLER_OMP_WAIT_POLICY", "ACTIVE")
+    given = qa_latency.llamacpp_figures(fake, threads=2, repeats=1)
+    assert given["seen"] == "ACTIVE" and given["llamacpp_omp_wait_policy"] == "ACTIVE"
+
+
 def test_at_most_threads_lowers_and_restores_but_never_raises():
     before = torch.get_num_threads()  # 1: the module's fixture
     torch.set_num_threads(2)
