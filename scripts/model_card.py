@@ -12,6 +12,7 @@ import json
 import sys
 from pathlib import Path
 
+from model.data.world.generate import read_split_config
 from model.eval.results_json import PIPELINE_FILE
 
 # The stage check of the checkpoint itself, its LLM included (`python -m model.eval.stage_check
@@ -58,17 +59,15 @@ def _distillation_delta(chain: list[dict]) -> list[str]:
 
 def _world_args(dataroot: str | None, version: str) -> str:
     """``--scenes`` (and ``--seconds``) of the split a run used, read from the data on disk: the script's
-    defaults may be overridden. The scene table gives the count; the generator's ``world_<split>.json``
-    the scene length (absent for data the generator did not write)."""
+    defaults may be overridden. The scene table gives the count; the generator's split config the scene
+    length (absent for data the generator did not write)."""
     root = Path(dataroot or "")
     table = root / version / "scene.json"
     if not table.is_file():
         return "--scenes N"
     args = f"--scenes {len(json.loads(table.read_text(encoding='utf-8')))}"
-    worlds = sorted(root.glob("world_*.json")) if dataroot else []
-    if len(worlds) == 1:
-        args += f" --seconds {json.loads(worlds[0].read_text(encoding='utf-8'))['seconds']:g}"
-    return args
+    generated = read_split_config(root, version.removeprefix("v1.0-"))
+    return args if generated is None else f"{args} --seconds {generated.seconds:g}"
 
 
 def _budget(config: dict) -> str:

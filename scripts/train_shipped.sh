@@ -35,8 +35,16 @@ tally() {
 }
 if [ -d data/train/v1.0-train ]; then
   # A train split generated for another recipe would be trained on silently; say so and stop instead.
-  have=$($PY -c 'import json; w = json.load(open("data/train/world_train.json")); print(w["scenes"], float(w["seconds"]))')
-  if [ "$have" != "$TRAIN_SCENES $(printf '%.1f' "$TRAIN_SECONDS")" ]; then
+  # The generator's own record of the split (model.data.world.generate.read_split_config), compared as
+  # numbers: "5", "5.0" and "5.00" are one length.
+  if ! have=$($PY - "$TRAIN_SCENES" "$TRAIN_SECONDS" <<'PY'
+import sys
+from model.data.world.generate import read_split_config
+c = read_split_config("data/train", "train")
+print("unknown" if c is None else f"{c.scenes} {c.seconds:g}")
+sys.exit(c is None or (c.scenes, c.seconds) != (int(sys.argv[1]), float(sys.argv[2])))
+PY
+  ); then
     echo "data/train holds $have (scenes, seconds); this run wants $TRAIN_SCENES scenes of $TRAIN_SECONDS s:" \
       "move data/train away (it is generated again) or set TRAIN_SCENES and TRAIN_SECONDS" >&2
     exit 2
