@@ -5,7 +5,9 @@ integers read and cached, ``--llm DIR`` quantized at load, and the ``--no-packed
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -585,3 +587,22 @@ def test_fused_steps_run_on_the_decode_threads_and_answer_as_on_the_callers(tiny
         torch.testing.assert_close(a.attention, b.attention, rtol=0, atol=1e-6)
     finally:
         torch.set_num_threads(before)
+
+
+def test_decode_kernels_bench_times_every_form(tmp_path):
+    """bench/decode_kernels.py runs each weight form and attention call and prints their times as JSON,
+    the fused step's own int4 form and bmm among them."""
+    run = subprocess.run(
+        [sys.executable, str(REPO / "bench" / "decode_kernels.py"), "--repeats", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    linears, attention = out["linears_ms_per_step"], out["attention_ms_per_step"]
+    assert {"fp32", "int4pack (default)", "int8_weight_only"} <= set(linears)
+    assert {"bmm (default)", "sdpa_gqa"} <= set(attention)
+    assert all(ms > 0 for ms in [*linears.values(), *attention.values()])
+    assert out["threads"] == 1
