@@ -439,3 +439,30 @@ def test_snapshot_every_must_be_a_multiple_of_checkpoint_every(tmp_path):
         apply_overrides(
             TrainConfig(), {"detect": {"loop": {"checkpoint_every": 4, "snapshot_every": 6}}}, "t"
         )
+
+
+def test_align_with_sector_knockouts_trains(split_dir, chain, tmp_path):
+    config = write_config(
+        tmp_path / "c.json",
+        {
+            "data": {"max_samples": 1},
+            "align": {
+                "existence_only": True,
+                "max_qa_per_sample": None,
+                "sector_knockout": 1.0,
+                "loop": {"global_batch": 1},
+            },
+        },
+    )
+    out = tmp_path / "run"
+    init = ["--init", str(chain["detect"]), "--config", str(config), "--steps", "2"]
+    assert train("align", split_dir, out, *init) == 0
+    rows = metrics(out, "align")
+    assert all(math.isfinite(r["loss"]) for r in rows)
+    assert [r["knockouts"] for r in rows] == [1.0, 1.0]  # the sample has a Yes existence question
+
+
+def test_sector_knockout_is_a_probability(tmp_path):
+    path = write_config(tmp_path / "c.json", {"align": {"sector_knockout": 1.5}})
+    with pytest.raises(ConfigError, match="align.sector_knockout is a probability"):
+        load_config(path, tiny_preset())

@@ -45,6 +45,11 @@ def _check_max_qa(name: str, value: int | None) -> None:
         raise ConfigError(f"{name} must be >= 1 or null, got {value}")
 
 
+def _check_probability(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ConfigError(f"{name} is a probability in [0, 1], got {value}")
+
+
 def _check_existence_only(name: str, existence_only: bool, categories: tuple[str, ...]) -> None:
     if existence_only and "perception" not in categories:
         raise ConfigError(f"{name}.existence_only needs 'perception' in {name}.categories, got {categories}")
@@ -155,11 +160,16 @@ class AlignConfig:
     # and the aligned LLM answered them below the majority class; with every existence question of a
     # sample and nothing else, above it (see the README's training section).
     existence_only: bool = False
+    # Probability per sample that one view asked about with the answer Yes has its tokens replaced by the
+    # sample's mean token and its existence questions trained to "No." (model.train.knockout), so that
+    # the answer has to come from the asked view's tokens. 0: never.
+    sector_knockout: float = 0.0
 
     def __post_init__(self) -> None:
         _check_categories("align.categories", self.categories)
         _check_max_qa("align.max_qa_per_sample", self.max_qa_per_sample)
         _check_existence_only("align", self.existence_only, self.categories)
+        _check_probability("align.sector_knockout", self.sector_knockout)
 
 
 @dataclass(frozen=True)
@@ -181,11 +191,13 @@ class DistillConfig:
     answer_loss: AnswerLoss = AnswerLoss.PER_TOKEN  # as AlignConfig.answer_loss
     balance_yes_no: bool = False  # as AlignConfig.balance_yes_no
     existence_only: bool = False  # as AlignConfig.existence_only
+    sector_knockout: float = 0.0  # as AlignConfig.sector_knockout
 
     def __post_init__(self) -> None:
         _check_categories("distill.categories", self.categories)
         _check_max_qa("distill.max_qa_per_sample", self.max_qa_per_sample)
         _check_existence_only("distill", self.existence_only, self.categories)
+        _check_probability("distill.sector_knockout", self.sector_knockout)
         if self.projector_lr < 0 or self.vqa_weight < 0 or self.detection_weight < 0:
             raise ConfigError("distill: projector_lr, vqa_weight and detection_weight must be >= 0")
 

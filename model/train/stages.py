@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import copy
 import math
+import random
 import shutil
 from pathlib import Path
 
@@ -59,6 +60,7 @@ from model.data.atomic import staging_dir
 from model.data.drivelm import QA_CATEGORIES
 from model.data.existence_query import parse_existence_question
 from model.data.split import QAPair, SplitItem, TrainSplit, select_qa, spread
+from model.data.world.questions import view_sectors
 from model.lm.bevlm import AnswerLoss, BevLM
 from model.lm.checkpoint import (
     CONFIG_FILE,
@@ -72,6 +74,7 @@ from model.lm.checkpoint import (
 from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm, state_dict_sha256
 from model.lm.projector import TokenSource
 from model.train.config import TrainConfig, ValConfig
+from model.train.knockout import Knockout, choose_knockout, knocked_out
 from model.train.loop import DistContext, ParamGroup, StepLoss
 
 STAGES: tuple[str, ...] = ("detect", "align", "distill", "rand-aux", "plan")
@@ -338,6 +341,7 @@ class _QAStage(_StageBase):
     answer_loss: AnswerLoss
     balance_yes_no: bool
     existence_only: bool
+    sector_knockout: float  # probability per sample of a knock-out (model.train.knockout)
 
     def _pairs(self, item: SplitItem) -> tuple[QAPair, ...]:
         """The QA this stage trains on: the sample's in ``categories``, only its existence questions
@@ -353,10 +357,12 @@ class _QAStage(_StageBase):
             raise ConfigError(f"{self.name}: no sample of {split.root} has an existence question")
         return items
 
-    def _qa_loss(self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots) -> tuple[list[Tensor], int]:
+    def _qa_loss(
+        self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots
+    ) -> tuple[list[Tensor], int, int]:
         """Per-sample mean CE over each sample's packed QA (``BevLM.tokens``' input: BEV (B, C, H, W) or
-        image features (B, 6, C, h, w)); and the QA count."""
-        losses, n_qa = [], 0
+        image features (B, 6, C, h, w)); the QA count; and how many samples had a sector knocked out."""
+        losses, n_qa, n_knockouts = [], 0, 0
         for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
             pairs = select_qa(
                 self._pairs(item),
@@ -367,10 +373,23 @@ class _QAStage(_StageBase):
                 balance_yes_no=self.balance_yes_no,
             )
             tokens = bevlm.tokens(bev[j : j + 1])  # (1, N, hidden)
+            knockout = self._knockout(bevlm, item, pairs, slot.epoch)
+            if knockout is not None:
+                tokens, pairs = knocked_out(tokens, pairs, knockout)
+                n_knockouts += 1
             questions, answers = [[p.question for p in pairs]], [[p.answer for p in pairs]]
             losses.append(bevlm.loss(tokens, questions, answers, self.answer_loss))
             n_qa += len(pairs)
-        return losses, n_qa
+        return losses, n_qa, n_knockouts
+
+    def _knockout(self, bevlm: BevLM, item: SplitItem, pairs: list[QAPair], epoch: int) -> Knockout | None:
+        if self.sector_knockout <= 0 or bevlm.downsampler is None:  # image tokens have no BEV sectors
+            return None
+        rows, cols = bevlm.downsampler.token_grid
+        token_grid = self.config.model.encoder.grid.with_cells(rows, cols)
+        rng = random.Random(f"{self.config.seed}/knockout/{epoch}/{item.token}")
+        sectors = view_sectors(self.split.sample(item.token))
+        return choose_knockout(pairs, sectors, token_grid, self.sector_knockout, rng)
 
 
 class AlignStage(_QAStage):
@@ -402,6 +421,7 @@ class AlignStage(_QAStage):
         self.max_qa = config.align.max_qa_per_sample
         self.answer_loss, self.balance_yes_no = config.align.answer_loss, config.align.balance_yes_no
         self.existence_only = config.align.existence_only
+        self.sector_knockout = config.align.sector_knockout
         self.items = self._qa_items(split)
         self.llm_ref = self.llm
 
@@ -422,9 +442,10 @@ class AlignStage(_QAStage):
 
     def loss(self, slots) -> StepLoss:
         items = self._items(slots)
-        losses, n_qa = self._qa_loss(self.bevlm, self.bev.get(items), items, slots)
+        losses, n_qa, n_knockouts = self._qa_loss(self.bevlm, self.bev.get(items), items, slots)
         total = torch.stack(losses).sum()
-        return StepLoss(total=total, parts={"loss": float(total.detach()), "qa_per_sample": float(n_qa)})
+        parts = {"loss": float(total.detach()), "qa_per_sample": float(n_qa), "knockouts": float(n_knockouts)}
+        return StepLoss(total=total, parts=parts)
 
     def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
         source = _frozen_bev(self.encoder, split, self.config.model, self.device, cache=False)
@@ -521,6 +542,7 @@ class DistillStage(_QAStage):
         self.categories, self.max_qa = d.categories, d.max_qa_per_sample
         self.answer_loss, self.balance_yes_no = d.answer_loss, d.balance_yes_no
         self.existence_only = d.existence_only
+        self.sector_knockout = d.sector_knockout
         self.items = self._qa_items(split)
         # A random decoder carries no LLM identity the viewer could check; its projector is not exported.
         self.llm_ref = None if random_aux else self.llm
@@ -573,7 +595,7 @@ class DistillStage(_QAStage):
         d = self.config.distill
         items = self._items(slots)
         bev = encode_items(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
-        qa_losses, n_qa = self._qa_loss(self.bevlm, bev, items, slots)
+        qa_losses, n_qa, n_knockouts = self._qa_loss(self.bevlm, bev, items, slots)
         det_losses = per_sample_detection(
             self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
         )
@@ -587,6 +609,7 @@ class DistillStage(_QAStage):
                 "qa_ce": float(qa.detach().sum()),
                 "detection": float(det.detach().sum()),
                 "qa_per_sample": float(n_qa),
+                "knockouts": float(n_knockouts),
             },
         )
 

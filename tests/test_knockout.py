@@ -1,0 +1,71 @@
+"""model.train.knockout: which view a sample's knock-out takes, what it does to the LLM tokens and to the
+packed answers."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from model.data.existence_query import VIEWS
+from model.data.geometry import BevGrid, ViewSectors
+from model.data.rig import make_rig
+from model.data.split import QAPair
+from model.train.knockout import KNOCKED_OUT_ANSWER, Knockout, choose_knockout, knocked_out
+
+SECTORS = ViewSectors.from_calibration(
+    {n: (c.K, c.T_ego_from_cam, c.width) for n, c in make_rig(0.25).items()}
+)
+TOKEN_GRID = BevGrid().with_cells(10, 10)
+PAIRS = (
+    QAPair("perception", "Are there cars to the back left of the ego car?", "Yes."),
+    QAPair("perception", "Are there moving pedestrians to the back left of the ego car?", "No."),
+    QAPair("perception", "Are there trucks to the front of the ego car?", "No."),
+    QAPair("perception", "Are there buses to the back of the ego car?", "Yes."),
+    QAPair("perception", "What is the status of the car to the back left?", "Parked."),
+)
+
+
+def test_no_knockout_at_probability_zero_or_without_a_yes():
+    rng = random.Random(0)
+    assert choose_knockout(PAIRS, SECTORS, TOKEN_GRID, 0.0, rng) is None
+    only_no = [p for p in PAIRS if p.answer == "No."]
+    assert choose_knockout(only_no, SECTORS, TOKEN_GRID, 1.0, rng) is None
+
+
+def test_the_knocked_out_view_is_one_answered_yes_and_its_mask_is_the_views_token_cells():
+    chosen = {choose_knockout(PAIRS, SECTORS, TOKEN_GRID, 1.0, random.Random(s)).view for s in range(40)}
+    assert chosen == {"back left", "back"}  # both Yes views are drawn, never a view answered only No
+    knockout = choose_knockout(PAIRS, SECTORS, TOKEN_GRID, 1.0, random.Random(1))
+    np.testing.assert_array_equal(knockout.token_mask, SECTORS.sector_mask(TOKEN_GRID, knockout.view).ravel())
+    # The six views partition the grid, so a knock-out never touches another view's cells.
+    masks = [SECTORS.sector_mask(TOKEN_GRID, v) for v in VIEWS]
+    assert (np.sum(masks, axis=0) == 1).all()
+
+
+def test_a_seeded_draw_repeats_and_the_probability_is_honoured():
+    draws = [choose_knockout(PAIRS, SECTORS, TOKEN_GRID, 0.5, random.Random(f"k/{i}")) for i in range(400)]
+    again = [choose_knockout(PAIRS, SECTORS, TOKEN_GRID, 0.5, random.Random(f"k/{i}")) for i in range(400)]
+    assert [d and d.view for d in draws] == [d and d.view for d in again]
+    assert 0.4 < sum(d is not None for d in draws) / len(draws) < 0.6
+
+
+def test_knocked_out_tokens_take_the_mean_and_the_views_questions_become_no():
+    knockout = Knockout("back left", SECTORS.sector_mask(TOKEN_GRID, "back left").ravel())
+    tokens = torch.randn(1, 100, 8, requires_grad=True)
+    masked, pairs = knocked_out(tokens, PAIRS, knockout)
+    inside = torch.from_numpy(knockout.token_mask)
+    torch.testing.assert_close(masked[0, inside], tokens.mean(dim=1).expand(int(inside.sum()), 8))
+    torch.testing.assert_close(masked[0, ~inside], tokens[0, ~inside])
+    masked.sum().backward()  # the projector still gets a gradient through the mean
+    assert tokens.grad is not None and torch.isfinite(tokens.grad).all()
+    assert [p.answer for p in pairs] == [KNOCKED_OUT_ANSWER, KNOCKED_OUT_ANSWER, "No.", "Yes.", "Parked."]
+    assert [p.question for p in pairs] == [p.question for p in PAIRS]
+
+
+def test_a_knockout_of_another_token_grid_is_refused():
+    knockout = Knockout("back", SECTORS.sector_mask(TOKEN_GRID, "back").ravel())
+    with pytest.raises(ValueError, match="does not fit"):
+        knocked_out(torch.zeros(1, 625, 8), PAIRS, knockout)
