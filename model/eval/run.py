@@ -375,7 +375,9 @@ def existence_maps(
     methods on every question was about an hour a model on this 2-core machine."""
     queries = existence_queries(questions, caps.yes_no_tokens)
     listed = {n: {m: [by[q] for q in queries] for m, by in f.maps.items()} for n, f in found.items()}
-    pointing = {n: pointing_by_method(questions, models[n].bev_grid, by, data) for n, by in listed.items()}
+    pointing = {
+        n: pointing_by_method(questions, models[n].bev_grid, by, data.val) for n, by in listed.items()
+    }
     default = best_method(pointing)
     out: dict[str, ExistenceMaps] = {}
     for name, f in found.items():
@@ -400,13 +402,13 @@ def pointing_by_method(
     questions: Sequence[ExistenceQuestion],
     grid: BevGrid,
     maps: Mapping[MapMethod, Sequence[np.ndarray]],
-    data: EvalData,
+    split: TrainSplit,
 ) -> dict[MapMethod, PointingScores]:
     """Each method's pointing scores (``model.eval.pointing``) of one model's maps of ``questions``,
     against the annotations each question's truth comes from."""
     frames: dict[str, tuple[list, ViewSectors]] = {}
     for token in {q.sample_token for q in questions}:
-        sample = data.val.sample(token)
+        sample = split.sample(token)
         sectors = view_sectors(sample)
         frames[token] = (frame_objects(sample, sectors, {}), sectors)
     # Each question's sector cells and matching objects, once for all methods' maps.
