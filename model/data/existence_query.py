@@ -2,17 +2,19 @@
 
 The generator (``model.data.world.questions.existence_question``) and the released DriveLM files ask
 "Are there {status} {class plural} to the {view} of the ego car?"; the paper quotes the variant
-"Is there a moving car in the front left?". ``parse_existence_question`` inverts both. It lives beside
-the data because training selects QA by it as well as evaluation.
+"Is there a moving car in the front left?". ``parse_existence_question`` inverts both, and
+``answer_from_objects`` answers a parsed question from a frame's annotations as the generator does. They
+live beside the data because training selects and relabels QA by them as well as evaluation.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from model.data.geometry import VIEW_NAMES
-from model.data.world.questions import CLASS_PLURAL, CLASS_SINGULAR, QUESTION_STATUSES
+from model.data.world.questions import CLASS_PLURAL, CLASS_SINGULAR, QUESTION_STATUSES, SceneObject
 
 VIEWS: tuple[str, ...] = tuple(VIEW_NAMES.values())  # "front", "front left", ...
 
@@ -91,3 +93,26 @@ def parse_existence_question(question: str) -> ExistenceQuery | None:
         return None
     view = "front" if match.group("in_front") else "back" if match.group("behind") else match.group("view")
     return ExistenceQuery(parsed[0], parsed[1], view)
+
+
+def matching_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> list[SceneObject]:
+    """The objects ``query`` asks about: its class, its view sector and its status (any for "")."""
+    return [
+        o
+        for o in objects
+        if o.cls == query.cls and o.view == query.view and (query.status == "" or o.status == query.status)
+    ]
+
+
+def answer_from_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> bool | None:
+    """The answer the (already range-filtered) annotations give, or None when they cannot tell.
+
+    Mirrors the generator: an object matches when its class and view match and its status equals the
+    asked one (any status for ""); an object of the class and view with unknown status (None) makes a
+    "no" uncertain."""
+    candidates = [o for o in objects if o.cls == query.cls and o.view == query.view]
+    if matching_objects(query, candidates):
+        return True
+    if any(o.status is None for o in candidates):
+        return None
+    return False

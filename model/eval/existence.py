@@ -18,32 +18,13 @@ from dataclasses import dataclass
 
 from model.data.answers import parse_yes_no
 from model.data.drivelm import DriveLMFile, iter_qa
-from model.data.existence_query import ExistenceQuery, parse_existence_question
+from model.data.existence_query import (
+    ExistenceQuery,
+    answer_from_objects,
+    parse_existence_question,
+)
 from model.data.sample import DataError, Sample
 from model.data.world.questions import SceneObject, frame_objects, view_sectors
-
-
-def matching_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> list[SceneObject]:
-    """The objects ``query`` asks about: its class, its view sector and its status (any for "")."""
-    return [
-        o
-        for o in objects
-        if o.cls == query.cls and o.view == query.view and (query.status == "" or o.status == query.status)
-    ]
-
-
-def answer_from_objects(query: ExistenceQuery, objects: Sequence[SceneObject]) -> bool | None:
-    """The answer the (already range-filtered) annotations give, or None when they cannot tell.
-
-    Mirrors the generator: an object matches when its class and view match and its status equals the
-    asked one (any status for ""); an object of the class and view with unknown status (None) makes a
-    "no" uncertain."""
-    candidates = [o for o in objects if o.cls == query.cls and o.view == query.view]
-    if matching_objects(query, candidates):
-        return True
-    if any(o.status is None for o in candidates):
-        return None
-    return False
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,9 @@ map from a position prior.
 For an existence question ("Are there cars to the front left of the ego car?") each of the four maps
 (``attribution.MapMethod``) of the model's answer is scored, carried back from the LLM's token grid to
 the BEV grid (``TokenDownsampler.carry_back``), against the annotations the question's truth is
-computed from (``existence.matching_objects``: its class, status and view sector). The method that
-points best, if better than a random cell of the asked sector, is the default (:func:`best_method`).
+computed from (``model.data.existence_query.matching_objects``: its class, status and view sector).
+The method that points best, if better than a random cell of the asked sector, is the default
+(:func:`best_method`).
 
 - **Pointing game** (Zhang et al., "Top-down Neural Attention by Excitation Backprop"; TorchRay's
   ``pointing_game`` is the reference): on the questions whose true answer is Yes, a hit is when the

@@ -45,6 +45,7 @@ from model.config import ModelConfig
 from model.data.atomic import staging_dir, swap_dir
 from model.data.drivelm import DriveLMFile, iter_qa, load_drivelm, save_drivelm
 from model.data.ego3d import Ego3DItem, load_ego3d
+from model.data.existence_query import matching_objects
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import TrainSplit, spread
 from model.data.world.generate import default_config, generate_split, read_split_config, split_exists
@@ -66,7 +67,6 @@ from model.eval.existence import (
     ExistenceSet,
     answered_correctly,
     collect_existence_questions,
-    matching_objects,
 )
 from model.eval.language import (
     DriveLMPrediction,

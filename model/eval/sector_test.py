@@ -44,10 +44,11 @@ from model.assemble import LoadedBevLm, ModelLoadError, load_bevlm, saved_llm_na
 from model.config import ConfigError
 from model.data.answers import parse_yes_no
 from model.data.drivelm import load_drivelm
+from model.data.existence_query import answer_from_objects
 from model.data.sample import DataError
 from model.data.split import TrainSplit
 from model.data.world.questions import frame_objects, view_sectors
-from model.eval.existence import ExistenceQuestion, answer_from_objects, collect_existence_questions
+from model.eval.existence import ExistenceQuestion, collect_existence_questions
 from model.eval.options import Caps
 from model.eval.pointing import OPPOSITE_VIEW
 from model.eval.qa_eval import BevStore, Query, answer_maps, existence_queries
