@@ -1,9 +1,10 @@
-"""model.train.knockout: which view a sample's knock-out takes, what it does to the LLM tokens and to the
-packed answers."""
+"""model.train.knockout: which view a sample's knock-out or swap takes, which donor frame a swap takes,
+what each does to the LLM tokens and to the packed answers."""
 
 from __future__ import annotations
 
 import random
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -13,7 +14,15 @@ from model.data.existence_query import VIEWS
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.rig import make_rig
 from model.data.split import QAPair
-from model.train.knockout import KNOCKED_OUT_ANSWER, Knockout, choose_knockout, knocked_out
+from model.train.knockout import (
+    KNOCKED_OUT_ANSWER,
+    Knockout,
+    Swap,
+    choose_knockout,
+    choose_swap,
+    knocked_out,
+    swapped,
+)
 
 SECTORS = ViewSectors.from_calibration(
     {n: (c.K, c.T_ego_from_cam, c.width) for n, c in make_rig(0.25).items()}
@@ -69,3 +78,57 @@ def test_a_knockout_of_another_token_grid_is_refused():
     knockout = Knockout("back", SECTORS.sector_mask(TOKEN_GRID, "back").ravel())
     with pytest.raises(ValueError, match="does not fit"):
         knocked_out(torch.zeros(1, 625, 8), PAIRS, knockout)
+
+
+@dataclass(frozen=True)
+class _Obj:  # the fields answer_from_objects reads
+    cls: str
+    view: str
+    status: str | None = ""
+
+
+DONOR_OBJECTS = {
+    "empty": [],  # answers every question No: the Yes ones flip
+    "same": [_Obj("car", "back left", "parked"), _Obj("bus", "back")],  # answers like the sample
+    "walker": [_Obj("pedestrian", "back left", "moving")],  # no car (Yes -> No), a walker (No -> Yes)
+    "unknown": [_Obj("pedestrian", "back left", None)],  # cannot settle the pedestrian question
+}
+BACK_LEFT = {PAIRS[0].question, PAIRS[1].question}
+
+
+def _swap(donors, seed=0, probability=1.0):
+    rng = random.Random(seed)
+    return choose_swap(PAIRS, SECTORS, TOKEN_GRID, probability, rng, donors, DONOR_OBJECTS.__getitem__)
+
+
+def test_a_swap_takes_a_donor_whose_annotations_turn_a_yes_of_the_view_to_no():
+    swaps = [_swap(["same", "unknown", "empty"], seed) for seed in range(20)]
+    assert {s.view for s in swaps} == {"back left", "back"}  # both Yes views are drawn
+    for swap in swaps:
+        # "same" flips nothing; "unknown" cannot settle back left, but has no bus at the back either
+        assert swap.donor_token in ({"empty"} if swap.view == "back left" else {"empty", "unknown"})
+        np.testing.assert_array_equal(swap.token_mask, SECTORS.sector_mask(TOKEN_GRID, swap.view).ravel())
+        asked = BACK_LEFT if swap.view == "back left" else {PAIRS[3].question}
+        assert swap.answers == dict.fromkeys(asked, "No.")
+    assert all(_swap(["same"], seed) is None for seed in range(20))
+    assert _swap(["empty"], probability=0.0) is None and _swap([]) is None
+
+
+def test_a_donor_may_also_turn_a_no_of_the_view_to_yes():
+    swap = next(
+        s for seed in range(40) if (s := _swap(["walker"], seed)) is not None and s.view == "back left"
+    )
+    assert swap.answers == {PAIRS[0].question: "No.", PAIRS[1].question: "Yes."}
+
+
+def test_swapped_tokens_come_from_the_donor_and_only_the_views_questions_are_relabelled():
+    mask = SECTORS.sector_mask(TOKEN_GRID, "back left").ravel()
+    swap = Swap("back left", mask, "empty", {PAIRS[0].question: "No.", PAIRS[1].question: "Yes."})
+    tokens, donor = torch.randn(1, 100, 8), torch.randn(1, 100, 8)
+    mixed, pairs = swapped(tokens, donor, PAIRS, swap)
+    inside = torch.from_numpy(mask)
+    torch.testing.assert_close(mixed[0, inside], donor[0, inside])
+    torch.testing.assert_close(mixed[0, ~inside], tokens[0, ~inside])
+    assert [p.answer for p in pairs] == ["No.", "Yes.", "No.", "Yes.", "Parked."]
+    with pytest.raises(ValueError, match="do not fit"):
+        swapped(tokens, torch.zeros(1, 625, 8), PAIRS, swap)

@@ -462,7 +462,32 @@ def test_align_with_sector_knockouts_trains(split_dir, chain, tmp_path):
     assert [r["knockouts"] for r in rows] == [1.0, 1.0]  # the sample has a Yes existence question
 
 
-def test_sector_knockout_is_a_probability(tmp_path):
-    path = write_config(tmp_path / "c.json", {"align": {"sector_knockout": 1.5}})
-    with pytest.raises(ConfigError, match="align.sector_knockout is a probability"):
+def test_align_with_sector_swaps_trains(chain, tmp_path):
+    # Two scenes, so a swap's donor comes from the other one.
+    data = tmp_path / "two"
+    args = ["--out", str(data), "--split", "train", "--scenes", "2", "--seed", "1", "--scale", "0.1"]
+    assert generate_main([*args, "--seconds", "2", "--workers", "1", "--quiet"]) == 0
+    config = write_config(
+        tmp_path / "c.json",
+        {
+            "align": {
+                "existence_only": True,
+                "max_qa_per_sample": None,
+                "sector_swap": 1.0,
+                "loop": {"global_batch": 2},
+            },
+        },
+    )
+    out = tmp_path / "run"
+    init = ["--init", str(chain["detect"]), "--config", str(config), "--steps", "3"]
+    assert train("align", data, out, *init) == 0
+    rows = metrics(out, "align")
+    assert all(math.isfinite(r["loss"]) for r in rows)
+    assert all(r["knockouts"] == 0 for r in rows) and sum(r["swaps"] for r in rows) > 0
+
+
+@pytest.mark.parametrize("field", ["sector_knockout", "sector_swap"])
+def test_sector_counterfactuals_are_probabilities(tmp_path, field):
+    path = write_config(tmp_path / "c.json", {"align": {field: 1.5}})
+    with pytest.raises(ConfigError, match=f"align.{field} is a probability"):
         load_config(path, tiny_preset())

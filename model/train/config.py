@@ -164,12 +164,18 @@ class AlignConfig:
     # sample's mean token and its existence questions trained to "No." (model.train.knockout), so that
     # the answer has to come from the asked view's tokens. 0: never.
     sector_knockout: float = 0.0
+    # Probability per sample (where no knock-out was drawn) that such a view takes its tokens from the
+    # same view of another scene's key frame without the object, its existence questions answered from
+    # that frame's annotations (model.train.knockout.choose_swap). Align only: the donor's BEV comes from
+    # the frozen encoder's cache, which distill, training the encoder, does not have. 0: never.
+    sector_swap: float = 0.0
 
     def __post_init__(self) -> None:
         _check_categories("align.categories", self.categories)
         _check_max_qa("align.max_qa_per_sample", self.max_qa_per_sample)
         _check_existence_only("align", self.existence_only, self.categories)
         _check_probability("align.sector_knockout", self.sector_knockout)
+        _check_probability("align.sector_swap", self.sector_swap)
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
-"""Sector knock-out: a training-time counterfactual that makes an existence answer depend on the asked
-place of the BEV.
+"""Sector knock-out and sector swap: training-time counterfactuals that make an existence answer depend
+on the asked place of the BEV.
 
 An aligned LLM can answer "Are there trucks to the back left of the ego car?" above the majority class
 from what the whole scene holds, without reading the back-left tokens: on the shipped models, replacing
@@ -9,11 +9,20 @@ some probability per sample, one view whose existence answer is Yes has its LLM 
 sample's mean token, and every packed existence question about that view is then trained to "No." (a
 knocked-out sector shows nothing); the other views' questions keep their answers, since the six view
 sectors do not overlap. The LLM can only learn both the plain and the knocked-out answers by reading
-the asked view's own tokens."""
+the asked view's own tokens.
+
+Trained with knock-out (align, 60 steps at probability 0.5 from the shipped baseline), the model learnt
+the mean token instead: it answered No to 87 % of the asked Yes questions with the asked view
+knocked out (46 % with the opposite one), but to none with the asked view's tokens swapped for those of
+a frame without such an object (``python -m model.eval.sector_test``). So the sector swap replaces the
+view's tokens by the same view's tokens of another train key frame (another scene) and answers the view's
+existence questions from that frame's annotations: a real place, with or without the object, where a
+constant fill token can be learnt as a sign for No."""
 
 from __future__ import annotations
 
 import random
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -21,14 +30,17 @@ import numpy as np
 import torch
 
 from model.data.answers import parse_yes_no
-from model.data.existence_query import parse_existence_question
+from model.data.existence_query import answer_from_objects, parse_existence_question
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import QAPair
+from model.data.world.questions import SceneObject
 
 if TYPE_CHECKING:
     from torch import Tensor
 
 KNOCKED_OUT_ANSWER = "No."
+YES_ANSWER = "Yes."
+DONOR_TRIES = 20  # random candidate frames tried per swap before giving up on it
 
 
 @dataclass(frozen=True, eq=False)  # holds an array: compare by identity
@@ -37,8 +49,33 @@ class Knockout:
     token_mask: np.ndarray  # (h * w,) bool: the LLM tokens whose cell centre lies in the view, row-major
 
 
+def _yes_views(pairs: Sequence[QAPair]) -> list[str]:
+    """The views ``pairs`` ask an existence question about with the answer Yes, sorted."""
+    return sorted(
+        {
+            query.view
+            for p in pairs
+            if (query := parse_existence_question(p.question)) is not None and parse_yes_no(p.answer) is True
+        }
+    )
+
+
+def _draw_view(
+    pairs: Sequence[QAPair], sectors: ViewSectors, token_grid: BevGrid, probability: float, rng: random.Random
+) -> tuple[str, np.ndarray] | None:
+    """With ``probability``, one view answered Yes (a seeded choice) and its (h * w,) token mask."""
+    if probability <= 0 or rng.random() >= probability:
+        return None
+    views = _yes_views(pairs)
+    if not views:
+        return None
+    view = rng.choice(views)
+    mask = sectors.sector_mask(token_grid, view).ravel()
+    return (view, mask) if mask.any() else None
+
+
 def choose_knockout(
-    pairs: tuple[QAPair, ...] | list[QAPair],
+    pairs: Sequence[QAPair],
     sectors: ViewSectors,
     token_grid: BevGrid,
     probability: float,
@@ -47,36 +84,81 @@ def choose_knockout(
     """With ``probability``, one of the views that ``pairs`` ask an existence question about with the
     answer Yes (a seeded choice), and its cells on ``token_grid``; None otherwise or where no such view
     has a token."""
-    if probability <= 0 or rng.random() >= probability:
-        return None
-    views = sorted(
-        {
-            query.view
-            for p in pairs
-            if (query := parse_existence_question(p.question)) is not None and parse_yes_no(p.answer) is True
-        }
-    )
-    if not views:
-        return None
-    view = rng.choice(views)
-    mask = sectors.sector_mask(token_grid, view).ravel()
-    return Knockout(view, mask) if mask.any() else None
+    drawn = _draw_view(pairs, sectors, token_grid, probability, rng)
+    return None if drawn is None else Knockout(*drawn)
 
 
-def knocked_out(
-    tokens: Tensor, pairs: tuple[QAPair, ...] | list[QAPair], knockout: Knockout
-) -> tuple[Tensor, list[QAPair]]:
-    """``tokens`` (1, h * w, hidden) with the view's tokens replaced by their sample's mean token, and
-    ``pairs`` with every existence question about the view answered :data:`KNOCKED_OUT_ANSWER`."""
-    if tokens.dim() != 3 or tokens.shape[1] != knockout.token_mask.shape[0]:
-        raise ValueError(
-            f"a knock-out of {knockout.token_mask.shape[0]} tokens does not fit tokens {tuple(tokens.shape)}"
-        )
-    mask = torch.from_numpy(knockout.token_mask).to(tokens.device)[None, :, None]  # (1, N, 1)
-    masked = torch.where(mask, tokens.mean(dim=1, keepdim=True), tokens)  # (1, N, hidden)
-    answered = []
+def _view_replaced(tokens: Tensor, token_mask: np.ndarray, fill: Tensor) -> Tensor:
+    """``tokens`` (1, N, hidden) with the ``token_mask`` (N,) ones taken from ``fill`` (1, 1 or N, hidden)."""
+    if tokens.dim() != 3 or tokens.shape[1] != token_mask.shape[0]:
+        raise ValueError(f"a view of {token_mask.shape[0]} tokens does not fit tokens {tuple(tokens.shape)}")
+    mask = torch.from_numpy(token_mask).to(tokens.device)[None, :, None]  # (1, N, 1)
+    return torch.where(mask, fill, tokens)
+
+
+def _relabelled(pairs: Sequence[QAPair], view: str, answer: Callable[[QAPair], str]) -> list[QAPair]:
+    """``pairs`` with every existence question about ``view`` answered ``answer(pair)``."""
+    out = []
     for p in pairs:
         query = parse_existence_question(p.question)
-        asks_view = query is not None and query.view == knockout.view
-        answered.append(replace(p, answer=KNOCKED_OUT_ANSWER) if asks_view else p)
-    return masked, answered
+        out.append(replace(p, answer=answer(p)) if query is not None and query.view == view else p)
+    return out
+
+
+def knocked_out(tokens: Tensor, pairs: Sequence[QAPair], knockout: Knockout) -> tuple[Tensor, list[QAPair]]:
+    """``tokens`` (1, h * w, hidden) with the view's tokens replaced by their sample's mean token, and
+    ``pairs`` with every existence question about the view answered :data:`KNOCKED_OUT_ANSWER`."""
+    masked = _view_replaced(tokens, knockout.token_mask, tokens.mean(dim=1, keepdim=True))
+    return masked, _relabelled(pairs, knockout.view, lambda _: KNOCKED_OUT_ANSWER)
+
+
+@dataclass(frozen=True, eq=False)  # holds an array: compare by identity
+class Swap:
+    view: str  # the swapped view
+    token_mask: np.ndarray  # (h * w,) bool, as Knockout.token_mask
+    donor_token: str  # the key frame the view's tokens come from
+    answers: dict[str, str]  # question about the view -> its answer on the donor ("Yes." / "No.")
+
+
+def choose_swap(
+    pairs: Sequence[QAPair],
+    sectors: ViewSectors,
+    token_grid: BevGrid,
+    probability: float,
+    rng: random.Random,
+    donors: Sequence[str],
+    objects_of: Callable[[str], Sequence[SceneObject]],
+) -> Swap | None:
+    """With ``probability``, a view drawn as for a knock-out and a donor key frame among ``donors``
+    (seeded, up to :data:`DONOR_TRIES` tried) whose annotations (``objects_of(token)``) answer every
+    existence question of ``pairs`` about that view, and at least one of its Yes questions No; None
+    otherwise."""
+    drawn = _draw_view(pairs, sectors, token_grid, probability, rng)
+    if drawn is None or not donors:
+        return None
+    view, mask = drawn
+    asked = [
+        (p, q) for p in pairs if (q := parse_existence_question(p.question)) is not None and q.view == view
+    ]
+    for _ in range(DONOR_TRIES):
+        donor = rng.choice(donors)
+        objects = objects_of(donor)
+        answers = {p.question: answer_from_objects(q, objects) for p, q in asked}
+        if None in answers.values():
+            continue  # the donor's annotations cannot settle a question: no label to train
+        if any(parse_yes_no(p.answer) is True and answers[p.question] is False for p, _ in asked):
+            labels = {k: YES_ANSWER if v else KNOCKED_OUT_ANSWER for k, v in answers.items()}
+            return Swap(view, mask, donor, labels)
+    return None
+
+
+def swapped(
+    tokens: Tensor, donor_tokens: Tensor, pairs: Sequence[QAPair], swap: Swap
+) -> tuple[Tensor, list[QAPair]]:
+    """``tokens`` (1, h * w, hidden) with the view's tokens taken from ``donor_tokens`` (1, h * w, hidden),
+    and ``pairs`` with every existence question about the view answered as the donor's annotations do."""
+    if donor_tokens.shape != tokens.shape:
+        raise ValueError(f"donor tokens {tuple(donor_tokens.shape)} do not fit tokens {tuple(tokens.shape)}")
+    return _view_replaced(tokens, swap.token_mask, donor_tokens), _relabelled(
+        pairs, swap.view, lambda p: swap.answers[p.question]
+    )

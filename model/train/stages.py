@@ -60,7 +60,7 @@ from model.data.atomic import staging_dir
 from model.data.drivelm import QA_CATEGORIES
 from model.data.existence_query import parse_existence_question
 from model.data.split import QAPair, SplitItem, TrainSplit, select_qa, spread
-from model.data.world.questions import view_sectors
+from model.data.world.questions import SceneObject, frame_objects, view_sectors
 from model.lm.bevlm import AnswerLoss, BevLM
 from model.lm.checkpoint import (
     CONFIG_FILE,
@@ -74,7 +74,7 @@ from model.lm.checkpoint import (
 from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm, state_dict_sha256
 from model.lm.projector import TokenSource
 from model.train.config import TrainConfig, ValConfig
-from model.train.knockout import Knockout, choose_knockout, knocked_out
+from model.train.knockout import choose_knockout, choose_swap, knocked_out, swapped
 from model.train.loop import DistContext, ParamGroup, StepLoss
 
 STAGES: tuple[str, ...] = ("detect", "align", "distill", "rand-aux", "plan")
@@ -342,6 +342,13 @@ class _QAStage(_StageBase):
     balance_yes_no: bool
     existence_only: bool
     sector_knockout: float  # probability per sample of a knock-out (model.train.knockout)
+    sector_swap: float  # probability per sample of a swap, where no knock-out was drawn
+    donor_bev: FrozenBev | None  # where a swap's donor BEV comes from (None: no swaps)
+
+    def __init__(self, config: TrainConfig, split: TrainSplit, ctx: DistContext) -> None:
+        super().__init__(config, split, ctx)
+        self._objects: dict[str, list[SceneObject]] = {}  # by sample token
+        self._donors_by_scene: dict[str, list[str]] = {}  # scene token -> other scenes' sample tokens
 
     def _pairs(self, item: SplitItem) -> tuple[QAPair, ...]:
         """The QA this stage trains on: the sample's in ``categories``, only its existence questions
@@ -359,10 +366,11 @@ class _QAStage(_StageBase):
 
     def _qa_loss(
         self, bevlm: BevLM, bev: Tensor, items: list[SplitItem], slots
-    ) -> tuple[list[Tensor], int, int]:
+    ) -> tuple[list[Tensor], int, dict[str, int]]:
         """Per-sample mean CE over each sample's packed QA (``BevLM.tokens``' input: BEV (B, C, H, W) or
-        image features (B, 6, C, h, w)); the QA count; and how many samples had a sector knocked out."""
-        losses, n_qa, n_knockouts = [], 0, 0
+        image features (B, 6, C, h, w)); the QA count; and how many samples had a sector knocked out and
+        how many swapped."""
+        losses, n_qa, counts = [], 0, {"knockouts": 0, "swaps": 0}
         for j, (item, slot) in enumerate(zip(items, slots, strict=True)):
             pairs = select_qa(
                 self._pairs(item),
@@ -373,23 +381,52 @@ class _QAStage(_StageBase):
                 balance_yes_no=self.balance_yes_no,
             )
             tokens = bevlm.tokens(bev[j : j + 1])  # (1, N, hidden)
-            knockout = self._knockout(bevlm, item, pairs, slot.epoch)
-            if knockout is not None:
-                tokens, pairs = knocked_out(tokens, pairs, knockout)
-                n_knockouts += 1
+            tokens, pairs, kind = self._counterfactual(bevlm, item, tokens, pairs, slot.epoch)
+            if kind is not None:
+                counts[kind] += 1
             questions, answers = [[p.question for p in pairs]], [[p.answer for p in pairs]]
             losses.append(bevlm.loss(tokens, questions, answers, self.answer_loss))
             n_qa += len(pairs)
-        return losses, n_qa, n_knockouts
+        return losses, n_qa, counts
 
-    def _knockout(self, bevlm: BevLM, item: SplitItem, pairs: list[QAPair], epoch: int) -> Knockout | None:
-        if self.sector_knockout <= 0 or bevlm.downsampler is None:  # image tokens have no BEV sectors
-            return None
+    def _counterfactual(
+        self, bevlm: BevLM, item: SplitItem, tokens: Tensor, pairs: list[QAPair], epoch: int
+    ) -> tuple[Tensor, list[QAPair], str | None]:
+        """The sample's tokens (1, N, hidden) and QA after a knock-out or a swap, if one is drawn, and
+        which ("knockouts" / "swaps" / None)."""
+        swaps = self.sector_swap if self.donor_bev is not None else 0.0
+        if bevlm.downsampler is None or max(self.sector_knockout, swaps) <= 0:  # image tokens: no sectors
+            return tokens, pairs, None
         rows, cols = bevlm.downsampler.token_grid
         token_grid = self.config.model.encoder.grid.with_cells(rows, cols)
-        rng = random.Random(f"{self.config.seed}/knockout/{epoch}/{item.token}")
         sectors = view_sectors(self.split.sample(item.token))
-        return choose_knockout(pairs, sectors, token_grid, self.sector_knockout, rng)
+        rng = random.Random(f"{self.config.seed}/knockout/{epoch}/{item.token}")
+        knockout = choose_knockout(pairs, sectors, token_grid, self.sector_knockout, rng)
+        if knockout is not None:
+            return *knocked_out(tokens, pairs, knockout), "knockouts"
+        if swaps <= 0:
+            return tokens, pairs, None
+        rng = random.Random(f"{self.config.seed}/swap/{epoch}/{item.token}")
+        swap = choose_swap(pairs, sectors, token_grid, swaps, rng, self._donors(item), self._objects_of)
+        if swap is None:
+            return tokens, pairs, None
+        donor_tokens = bevlm.tokens(self.donor_bev.get([self.split.item(swap.donor_token)]))
+        return *swapped(tokens, donor_tokens, pairs, swap), "swaps"
+
+    def _donors(self, item: SplitItem) -> list[str]:
+        """The key frames a swap may take a view from: other scenes' (a neighbouring frame of the same
+        scene shares most of its BEV), or the scene's other frames where the split has one scene."""
+        if item.scene_token not in self._donors_by_scene:
+            other = [i.token for i in self.items if i.scene_token != item.scene_token]
+            self._donors_by_scene[item.scene_token] = other
+        return self._donors_by_scene[item.scene_token] or [i.token for i in self.items if i.token != item.token]
+
+    def _objects_of(self, token: str) -> list[SceneObject]:
+        """A key frame's annotations as the existence questions read them (kept: donors repeat)."""
+        if token not in self._objects:
+            sample = self.split.sample(token)
+            self._objects[token] = frame_objects(sample, view_sectors(sample), {})
+        return self._objects[token]
 
 
 class AlignStage(_QAStage):
@@ -422,6 +459,7 @@ class AlignStage(_QAStage):
         self.answer_loss, self.balance_yes_no = config.align.answer_loss, config.align.balance_yes_no
         self.existence_only = config.align.existence_only
         self.sector_knockout = config.align.sector_knockout
+        self.sector_swap, self.donor_bev = config.align.sector_swap, self.bev
         self.items = self._qa_items(split)
         self.llm_ref = self.llm
 
@@ -442,9 +480,13 @@ class AlignStage(_QAStage):
 
     def loss(self, slots) -> StepLoss:
         items = self._items(slots)
-        losses, n_qa, n_knockouts = self._qa_loss(self.bevlm, self.bev.get(items), items, slots)
+        losses, n_qa, counts = self._qa_loss(self.bevlm, self.bev.get(items), items, slots)
         total = torch.stack(losses).sum()
-        parts = {"loss": float(total.detach()), "qa_per_sample": float(n_qa), "knockouts": float(n_knockouts)}
+        parts = {
+            "loss": float(total.detach()),
+            "qa_per_sample": float(n_qa),
+            **{k: float(v) for k, v in counts.items()},
+        }
         return StepLoss(total=total, parts=parts)
 
     def validate(self, split: TrainSplit, val: ValConfig) -> dict[str, float]:
@@ -543,6 +585,7 @@ class DistillStage(_QAStage):
         self.answer_loss, self.balance_yes_no = d.answer_loss, d.balance_yes_no
         self.existence_only = d.existence_only
         self.sector_knockout = d.sector_knockout
+        self.sector_swap, self.donor_bev = 0.0, None  # align only (AlignConfig.sector_swap)
         self.items = self._qa_items(split)
         # A random decoder carries no LLM identity the viewer could check; its projector is not exported.
         self.llm_ref = None if random_aux else self.llm
@@ -595,7 +638,7 @@ class DistillStage(_QAStage):
         d = self.config.distill
         items = self._items(slots)
         bev = encode_items(self.encoder, self.split, items, *_encoding(self.config.model), self.device)
-        qa_losses, n_qa, n_knockouts = self._qa_loss(self.bevlm, bev, items, slots)
+        qa_losses, n_qa, counts = self._qa_loss(self.bevlm, bev, items, slots)
         det_losses = per_sample_detection(
             self.detection(bev), [self.split.sample(i.token).boxes for i in items], self.detection
         )
@@ -609,7 +652,7 @@ class DistillStage(_QAStage):
                 "qa_ce": float(qa.detach().sum()),
                 "detection": float(det.detach().sum()),
                 "qa_per_sample": float(n_qa),
-                "knockouts": float(n_knockouts),
+                "knockouts": float(counts["knockouts"]),
             },
         )
 
