@@ -9,7 +9,8 @@ with the LLM tokens of one view replaced, in two ways:
 
 - ``swap``: by the same tokens of another val key frame, from another scene where possible, whose
   annotations answer the same question No. The asked view then shows a real place without such an
-  object, so the right answer becomes No. No training sees this.
+  object, so the right answer becomes No. Align's ``sector_swap`` trains the same kind of swap, on train
+  frames only: for a model trained with it the val frames are still unseen, the intervention is not.
 - ``mean``: by the sample's mean token. This is what align's and distill's ``sector_knockout`` trains, so
   for a model trained with it the mean test is not held out; the swap test is.
 

@@ -32,9 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--scale", type=float, help=f"camera size as a fraction of 1600x900 (default {DEFAULT_SCALE})"
     )
-    parser.add_argument(
-        "--seconds", type=float, help=f"scene length in seconds (default {SPLIT_SECONDS})"
-    )
+    parser.add_argument("--seconds", type=float, help=f"scene length in seconds (default {SPLIT_SECONDS})")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--overwrite", action="store_true", help="replace the split if it exists")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
