@@ -102,14 +102,17 @@ def _swap(donors, seed=0, probability=1.0):
 
 
 def test_a_swap_takes_a_donor_whose_annotations_turn_a_yes_of_the_view_to_no():
-    swaps = [_swap(["same", "unknown", "empty"], seed) for seed in range(20)]
+    swaps = [_swap(["same", "unknown", "empty"], seed) for seed in range(30)]
     assert {s.view for s in swaps} == {"back left", "back"}  # both Yes views are drawn
+    assert {s.donor_token for s in swaps} == {"unknown", "empty"}  # "same" turns no Yes to No
     for swap in swaps:
-        # "same" flips nothing; "unknown" cannot settle back left, but has no bus at the back either
-        assert swap.donor_token in ({"empty"} if swap.view == "back left" else {"empty", "unknown"})
         np.testing.assert_array_equal(swap.token_mask, SECTORS.sector_mask(TOKEN_GRID, swap.view).ravel())
-        asked = BACK_LEFT if swap.view == "back left" else {PAIRS[3].question}
-        assert swap.answers == dict.fromkeys(asked, "No.")
+        if swap.view == "back":
+            assert swap.answers == {PAIRS[3].question: "No."}
+        elif swap.donor_token == "empty":
+            assert swap.answers == dict.fromkeys(BACK_LEFT, "No.")
+        else:  # a pedestrian of unknown status cannot say whether moving pedestrians are there
+            assert swap.answers == {PAIRS[0].question: "No.", PAIRS[1].question: None}
     assert all(_swap(["same"], seed) is None for seed in range(20))
     assert _swap(["empty"], probability=0.0) is None and _swap([]) is None
 
@@ -130,5 +133,9 @@ def test_swapped_tokens_come_from_the_donor_and_only_the_views_questions_are_rel
     torch.testing.assert_close(mixed[0, inside], donor[0, inside])
     torch.testing.assert_close(mixed[0, ~inside], tokens[0, ~inside])
     assert [p.answer for p in pairs] == ["No.", "Yes.", "No.", "Yes.", "Parked."]
+    unsettled = Swap("back left", mask, "unknown", {PAIRS[0].question: "No.", PAIRS[1].question: None})
+    _, pairs = swapped(tokens, donor, PAIRS, unsettled)  # a question the donor cannot settle is left out
+    assert [p.question for p in pairs] == [PAIRS[i].question for i in (0, 2, 3, 4)]
+    assert [p.answer for p in pairs] == ["No.", "No.", "Yes.", "Parked."]
     with pytest.raises(ValueError, match="do not fit"):
         swapped(tokens, torch.zeros(1, 625, 8), PAIRS, swap)

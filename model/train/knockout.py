@@ -117,7 +117,9 @@ class Swap:
     view: str  # the swapped view
     token_mask: np.ndarray  # (h * w,) bool, as Knockout.token_mask
     donor_token: str  # the key frame the view's tokens come from
-    answers: dict[str, str]  # question about the view -> its answer on the donor ("Yes." / "No.")
+    # question about the view -> its answer on the donor ("Yes." / "No."), None where the donor's
+    # annotations cannot settle it (an object of the class with unknown status): not trained
+    answers: dict[str, str | None]
 
 
 def choose_swap(
@@ -130,9 +132,8 @@ def choose_swap(
     objects_of: Callable[[str], Sequence[SceneObject]],
 ) -> Swap | None:
     """With ``probability``, a view drawn as for a knock-out and a donor key frame among ``donors``
-    (seeded, up to :data:`DONOR_TRIES` tried) whose annotations (``objects_of(token)``) answer every
-    existence question of ``pairs`` about that view, and at least one of its Yes questions No; None
-    otherwise."""
+    (seeded, up to :data:`DONOR_TRIES` tried) whose annotations (``objects_of(token)``) answer at least
+    one of the view's Yes questions in ``pairs`` No; None otherwise."""
     drawn = _draw_view(pairs, sectors, token_grid, probability, rng)
     if drawn is None or not donors:
         return None
@@ -144,10 +145,10 @@ def choose_swap(
         donor = rng.choice(donors)
         objects = objects_of(donor)
         answers = {p.question: answer_from_objects(q, objects) for p, q in asked}
-        if None in answers.values():
-            continue  # the donor's annotations cannot settle a question: no label to train
         if any(parse_yes_no(p.answer) is True and answers[p.question] is False for p, _ in asked):
-            labels = {k: YES_ANSWER if v else KNOCKED_OUT_ANSWER for k, v in answers.items()}
+            labels = {
+                k: None if v is None else YES_ANSWER if v else KNOCKED_OUT_ANSWER for k, v in answers.items()
+            }
             return Swap(view, mask, donor, labels)
     return None
 
@@ -156,9 +157,10 @@ def swapped(
     tokens: Tensor, donor_tokens: Tensor, pairs: Sequence[QAPair], swap: Swap
 ) -> tuple[Tensor, list[QAPair]]:
     """``tokens`` (1, h * w, hidden) with the view's tokens taken from ``donor_tokens`` (1, h * w, hidden),
-    and ``pairs`` with every existence question about the view answered as the donor's annotations do."""
+    and ``pairs`` with every existence question about the view answered as the donor's annotations do
+    (left out where they cannot tell)."""
     if donor_tokens.shape != tokens.shape:
         raise ValueError(f"donor tokens {tuple(donor_tokens.shape)} do not fit tokens {tuple(tokens.shape)}")
-    return _view_replaced(tokens, swap.token_mask, donor_tokens), _relabelled(
-        pairs, swap.view, lambda p: swap.answers[p.question]
-    )
+    kept = [p for p in pairs if swap.answers.get(p.question, "") is not None]
+    relabelled = _relabelled(kept, swap.view, lambda p: swap.answers[p.question])
+    return _view_replaced(tokens, swap.token_mask, donor_tokens), relabelled
