@@ -419,7 +419,8 @@ class _QAStage(_StageBase):
         if item.scene_token not in self._donors_by_scene:
             other = [i.token for i in self.items if i.scene_token != item.scene_token]
             self._donors_by_scene[item.scene_token] = other
-        return self._donors_by_scene[item.scene_token] or [i.token for i in self.items if i.token != item.token]
+        other = self._donors_by_scene[item.scene_token]
+        return other if other else [i.token for i in self.items if i.token != item.token]
 
     def _objects_of(self, token: str) -> list[SceneObject]:
         """A key frame's annotations as the existence questions read them (kept: donors repeat)."""
