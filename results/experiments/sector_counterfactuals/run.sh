@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sector counterfactuals (README, "Does an answer read the asked view?"): 60 more align steps from the
-# shipped baseline with no counterfactual (ctl), sector knock-out (ko) and sector swap (swap), each at
-# probability 0.5, then python -m model.eval.sector_test on each and on the shipped pair.
+# shipped baseline with no counterfactual (ctl), sector knock-out (ko) and sector swap (swap) at
+# probability 0.5, and sector swap at probability 1 (swap_all), then python -m model.eval.sector_test on
+# each and on the shipped pair.
 # Run from the repository root with data/train (80 scenes of 5 s) and data/val as train_shipped.sh makes them.
 set -euo pipefail
 export OMP_WAIT_POLICY=PASSIVE MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824
@@ -22,7 +23,7 @@ meta["weights_sha256"] = hashlib.sha256((dst / "model.safetensors").read_bytes()
 (dst / "config.json").write_text(json.dumps(meta, indent=2) + "\n")
 shutil.copy(src / "run.json", dst / "run.json")
 PYEOF
-for n in ctl ko swap; do
+for n in ctl ko swap swap_all; do
   resume=""; [ -d runs/$n/align ] && resume="--resume"
   [ -f runs/$n/align/model.safetensors ] && [ ! -d runs/$n/align/train_state ] || \
     $PY -m model.train align --data data/train --val data/val --config $E/$n/config.json \
