@@ -441,24 +441,24 @@ def test_snapshot_every_must_be_a_multiple_of_checkpoint_every(tmp_path):
         )
 
 
-def test_align_with_sector_knockouts_trains(split_dir, chain, tmp_path):
-    config = write_config(
-        tmp_path / "c.json",
-        {
-            "data": {"max_samples": 1},
-            "align": {
-                "existence_only": True,
-                "max_qa_per_sample": None,
-                "sector_knockout": 1.0,
-                "loop": {"global_batch": 1},
-            },
-        },
-    )
+def _existence_align_rows(
+    data: Path, detect: Path, tmp_path: Path, align: dict, steps: int, max_samples: int | None = None
+) -> list[dict]:
+    """Metrics rows of an existence-only align run (every existence question packed) with ``align``'s
+    overrides, from ``detect``."""
+    overrides = {"existence_only": True, "max_qa_per_sample": None, **align}
+    config = write_config(tmp_path / "c.json", {"data": {"max_samples": max_samples}, "align": overrides})
     out = tmp_path / "run"
-    init = ["--init", str(chain["detect"]), "--config", str(config), "--steps", "2"]
-    assert train("align", split_dir, out, *init) == 0
+    init = ["--init", str(detect), "--config", str(config), "--steps", str(steps)]
+    assert train("align", data, out, *init) == 0
     rows = metrics(out, "align")
     assert all(math.isfinite(r["loss"]) for r in rows)
+    return rows
+
+
+def test_align_with_sector_knockouts_trains(split_dir, chain, tmp_path):
+    align = {"sector_knockout": 1.0, "loop": {"global_batch": 1}}
+    rows = _existence_align_rows(split_dir, chain["detect"], tmp_path, align, steps=2, max_samples=1)
     assert [r["knockouts"] for r in rows] == [1.0, 1.0]  # the sample has a Yes existence question
 
 
@@ -467,22 +467,8 @@ def test_align_with_sector_swaps_trains(chain, tmp_path):
     data = tmp_path / "two"
     args = ["--out", str(data), "--split", "train", "--scenes", "2", "--seed", "1", "--scale", "0.1"]
     assert generate_main([*args, "--seconds", "2", "--workers", "1", "--quiet"]) == 0
-    config = write_config(
-        tmp_path / "c.json",
-        {
-            "align": {
-                "existence_only": True,
-                "max_qa_per_sample": None,
-                "sector_swap": 1.0,
-                "loop": {"global_batch": 2},
-            },
-        },
-    )
-    out = tmp_path / "run"
-    init = ["--init", str(chain["detect"]), "--config", str(config), "--steps", "3"]
-    assert train("align", data, out, *init) == 0
-    rows = metrics(out, "align")
-    assert all(math.isfinite(r["loss"]) for r in rows)
+    align = {"sector_swap": 1.0, "loop": {"global_batch": 2}}
+    rows = _existence_align_rows(data, chain["detect"], tmp_path, align, steps=3)
     assert all(r["knockouts"] == 0 for r in rows) and sum(r["swaps"] for r in rows) > 0
 
 

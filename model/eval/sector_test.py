@@ -58,6 +58,7 @@ from model.eval.tables import paired_difference_ci
 from model.lm.attribution import MapMethod
 from model.lm.checkpoint import CheckpointError, read_checkpoint_info
 from model.lm.llm import LoadedLlm, llm_spec_from_arg, load_llm
+from model.lm.projector import tokens_replaced
 
 SWAP = "swap"
 MEAN = "mean"
@@ -106,17 +107,15 @@ class SectorTest:
     seconds: float
 
 
-def view_mask(vm: LoadedBevLm, sample_token: str, view: str, split: TrainSplit) -> torch.Tensor:
+def view_mask(vm: LoadedBevLm, sample_token: str, view: str, split: TrainSplit) -> np.ndarray:
     """(N,) bool: the LLM tokens whose cell centre lies in ``view`` of the sample's rig."""
-    mask = view_sectors(split.sample(sample_token)).sector_mask(vm.token_grid, view).ravel()
-    return torch.from_numpy(mask)
+    return view_sectors(split.sample(sample_token)).sector_mask(vm.token_grid, view).ravel()
 
 
-def replaced(tokens: torch.Tensor, mask: torch.Tensor, source: torch.Tensor | None) -> torch.Tensor:
+def replaced(tokens: torch.Tensor, mask: np.ndarray, source: torch.Tensor | None) -> torch.Tensor:
     """``tokens`` (1, N, hidden) with the ``mask`` (N,) tokens taken from ``source`` (1, N, hidden), or,
     with None, set to the sample's mean token."""
-    fill = tokens.mean(dim=1, keepdim=True).expand_as(tokens) if source is None else source
-    return torch.where(mask[None, :, None], fill, tokens)
+    return tokens_replaced(tokens, mask, tokens.mean(dim=1, keepdim=True) if source is None else source)
 
 
 def donor_frame(

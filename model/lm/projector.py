@@ -11,6 +11,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -127,3 +128,14 @@ class MlpProjector(nn.Module):
 def grid_to_tokens(features: torch.Tensor) -> torch.Tensor:
     """(B, C, h, w) -> (B, h*w, C), row-major: token i is cell (i // w, i % w)."""
     return features.flatten(2).transpose(1, 2)
+
+
+def tokens_replaced(
+    tokens: torch.Tensor, token_mask: np.ndarray | torch.Tensor, fill: torch.Tensor
+) -> torch.Tensor:
+    """``tokens`` (1, N, hidden) with the ``token_mask`` (N,) ones taken from ``fill`` (1, 1 or N,
+    hidden): part of the BEV replaced, as training's sector knock-out and swap and the sector test do."""
+    if tokens.dim() != 3 or tokens.shape[1] != token_mask.shape[0]:
+        raise ValueError(f"a mask of {token_mask.shape[0]} tokens does not fit tokens {tuple(tokens.shape)}")
+    mask = torch.as_tensor(token_mask, dtype=torch.bool, device=tokens.device)[None, :, None]  # (1, N, 1)
+    return torch.where(mask, fill, tokens)

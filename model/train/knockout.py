@@ -27,13 +27,13 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from model.data.answers import parse_yes_no
 from model.data.existence_query import answer_from_objects, parse_existence_question
 from model.data.geometry import BevGrid, ViewSectors
 from model.data.split import QAPair
 from model.data.world.questions import SceneObject
+from model.lm.projector import tokens_replaced
 
 if TYPE_CHECKING:
     from torch import Tensor
@@ -88,14 +88,6 @@ def choose_knockout(
     return None if drawn is None else Knockout(*drawn)
 
 
-def _view_replaced(tokens: Tensor, token_mask: np.ndarray, fill: Tensor) -> Tensor:
-    """``tokens`` (1, N, hidden) with the ``token_mask`` (N,) ones taken from ``fill`` (1, 1 or N, hidden)."""
-    if tokens.dim() != 3 or tokens.shape[1] != token_mask.shape[0]:
-        raise ValueError(f"a view of {token_mask.shape[0]} tokens does not fit tokens {tuple(tokens.shape)}")
-    mask = torch.from_numpy(token_mask).to(tokens.device)[None, :, None]  # (1, N, 1)
-    return torch.where(mask, fill, tokens)
-
-
 def _relabelled(pairs: Sequence[QAPair], view: str, answer: Callable[[QAPair], str]) -> list[QAPair]:
     """``pairs`` with every existence question about ``view`` answered ``answer(pair)``."""
     out = []
@@ -108,7 +100,7 @@ def _relabelled(pairs: Sequence[QAPair], view: str, answer: Callable[[QAPair], s
 def knocked_out(tokens: Tensor, pairs: Sequence[QAPair], knockout: Knockout) -> tuple[Tensor, list[QAPair]]:
     """``tokens`` (1, h * w, hidden) with the view's tokens replaced by their sample's mean token, and
     ``pairs`` with every existence question about the view answered :data:`KNOCKED_OUT_ANSWER`."""
-    masked = _view_replaced(tokens, knockout.token_mask, tokens.mean(dim=1, keepdim=True))
+    masked = tokens_replaced(tokens, knockout.token_mask, tokens.mean(dim=1, keepdim=True))
     return masked, _relabelled(pairs, knockout.view, lambda _: KNOCKED_OUT_ANSWER)
 
 
@@ -163,4 +155,4 @@ def swapped(
         raise ValueError(f"donor tokens {tuple(donor_tokens.shape)} do not fit tokens {tuple(tokens.shape)}")
     kept = [p for p in pairs if swap.answers.get(p.question, "") is not None]
     relabelled = _relabelled(kept, swap.view, lambda p: swap.answers[p.question])
-    return _view_replaced(tokens, swap.token_mask, donor_tokens), relabelled
+    return tokens_replaced(tokens, swap.token_mask, donor_tokens), relabelled
