@@ -57,6 +57,8 @@ def bevlm_config(model: ModelConfig) -> BevLmConfig:
     return BevLmConfig(
         bev_channels=model.encoder.embed_dim,
         bev_hw=(grid.rows, grid.cols),
+        bev_xy_range=(grid.x_range, grid.y_range),
+        bev_layout=model.bev_layout,
         projector=model.projector,
         tokens=model.tokens,
         image_hw=model.image_feature_hw,

@@ -19,7 +19,7 @@ from typing import Any
 
 from model.bev.detection import DetectionConfig
 from model.bev.encoder import BevEncoderConfig
-from model.lm.projector import Downsample, ProjectorConfig, TokenSource
+from model.lm.projector import BevLayout, Downsample, ProjectorConfig, TokenSource
 
 
 class ConfigError(ValueError):
@@ -76,9 +76,14 @@ class ModelConfig:
     # (3, 6) = 108 sits near the BEV path's 10x10 = 100, so the two compare at one token budget (the
     # full level at 224x400 is 7x13 per camera, 546 tokens); None: the full level, as the paper.
     image_token_grid: tuple[int, int] | None = (3, 6)
+    # BEV tokens only: their prompt layout (``model.lm.projector.BevLayout``). Raster is the default so
+    # that a checkpoint saved before the field existed reads as what it was trained with.
+    bev_layout: BevLayout = BevLayout.RASTER
 
     def __post_init__(self) -> None:
         enc, det = self.encoder, self.detection
+        if self.tokens is TokenSource.IMAGE and self.bev_layout is not BevLayout.RASTER:
+            raise ConfigError("model.bev_layout applies to BEV tokens; image tokens are laid out by camera")
         if det.grid != enc.grid or det.in_channels != enc.embed_dim:
             raise ConfigError(
                 "model.detection.grid and in_channels must equal model.encoder.grid and embed_dim "

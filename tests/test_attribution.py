@@ -128,7 +128,7 @@ def test_rollout_on_model_matches_the_full_product(model, sample):
     product = torch.linalg.multi_dot(mats[::-1]) if len(mats) > 2 else mats[1] @ mats[0]
     rows = product[scored.query_positions]  # (T, L); rollout rows sum to 1
     torch.testing.assert_close(rows.sum(-1), torch.ones(T))
-    bev = rows[:, model.bev_slice]
+    bev = rows[:, model.bev_positions]
     torch.testing.assert_close(result.per_token_bev_share, bev.sum(-1), atol=1e-5, rtol=1e-4)
     expected = bev.reshape(T, *GRID) / bev.amax(-1).reshape(T, 1, 1)
     torch.testing.assert_close(result.per_token, expected, atol=1e-5, rtol=1e-4)

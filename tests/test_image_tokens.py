@@ -126,7 +126,9 @@ def test_bevlm_reads_image_tokens_through_encode_and_tokens(split_dir, llm) -> N
     n = len(CAMERA_NAMES) * 1 * 2
     assert model.num_bev_tokens == n and model.token_grid == (6, 2)
     assert model.prefix_ids.count(model.bev_context_id) == n
-    assert model.bev_slice.stop - model.bev_slice.start == n
+    assert model.bev_positions.tolist() == list(
+        range(int(model.bev_positions[0]), int(model.bev_positions[0]) + n)
+    )
     modules = model.trainable_modules()
     assert set(modules) == {"image_tokenizer", "projector", "bev_markers", "encoder"}
     assert "camera_embed" in dict(modules["image_tokenizer"].named_parameters())

@@ -13,7 +13,7 @@ from torch import nn
 from model.bev.backbone import BackboneConfig
 from model.bev.encoder import BevEncoder, BevEncoderConfig
 from model.bev.inputs import CameraBatch
-from model.data.geometry import BevGrid
+from model.data.geometry import BevGrid, ViewSectors
 from model.data.rig import make_rig
 from model.data.sample import CAMERA_NAMES
 from model.lm.bevlm import (
@@ -45,7 +45,16 @@ from model.lm.llm import (
     load_llm,
     smollm2_gguf_path,
 )
-from model.lm.projector import Downsample, MlpProjector, ProjectorConfig, TokenDownsampler, grid_to_tokens
+from model.lm.projector import (
+    BevLayout,
+    Downsample,
+    MlpProjector,
+    ProjectorConfig,
+    TokenDownsampler,
+    TokenSource,
+    grid_to_tokens,
+    view_groups,
+)
 
 C, BEV_HW, GRID = 8, (8, 8), (4, 4)
 N = GRID[0] * GRID[1]
@@ -68,10 +77,15 @@ def llm():
 
 
 def make_model(
-    llm, downsample: Downsample = Downsample.MAX_POOL, encoder: nn.Module | None = None, seed: int = 0
+    llm,
+    downsample: Downsample = Downsample.MAX_POOL,
+    encoder: nn.Module | None = None,
+    seed: int = 0,
+    layout: BevLayout = BevLayout.RASTER,
 ):
     torch.manual_seed(seed)
-    config = BevLmConfig(bev_channels=C, bev_hw=BEV_HW, projector=ProjectorConfig(downsample, GRID))
+    projector = ProjectorConfig(downsample, GRID)
+    config = BevLmConfig(bev_channels=C, bev_hw=BEV_HW, projector=projector, bev_layout=layout)
     return BevLM(encoder, llm, config)
 
 
@@ -185,8 +199,10 @@ def test_special_tokens_and_prompt_layout(model):
     open_id, close_id, ctx_id = (tok.convert_tokens_to_ids(t) for t in (BEV_OPEN, BEV_CLOSE, BEV_CONTEXT))
     assert len({open_id, close_id, ctx_id}) == 3
     assert ids.count(open_id) == 1 and ids.count(close_id) == 1 and ids.count(ctx_id) == N
-    s = model.bev_slice
-    assert ids[s.start - 1] == open_id and ids[s.stop] == close_id and set(ids[s]) == {ctx_id}
+    positions = model.bev_positions.tolist()  # raster: one block, in grid order
+    assert positions == list(range(positions[0], positions[0] + N))
+    assert ids[positions[0] - 1] == open_id and ids[positions[-1] + 1] == close_id
+    assert {ids[p] for p in positions} == {ctx_id}
     assert ids[-1] == close_id  # the cached prefix ends at </bev>
     text = tok.decode(ids + model.question_ids(QUESTION))
     assert text.startswith("<|im_start|>system\n") and text.endswith(
@@ -216,15 +232,71 @@ def test_masked_scatter_puts_bev_tokens_at_placeholders(model):
     ids = torch.tensor([model.prefix_ids + model.question_ids(QUESTION)])
     embeds = model._embed(ids, tokens)
     table = model.llm.get_input_embeddings().weight
-    s = model.bev_slice
-    assert torch.equal(embeds[0, s], tokens[0])
-    assert torch.equal(embeds[0, s.start - 1], model.bev_markers.weight[0].detach())
-    assert torch.equal(embeds[0, s.stop], model.bev_markers.weight[1].detach())
+    positions = model.bev_positions
+    assert torch.equal(embeds[0, positions], tokens[0])
+    first, last = int(positions.min()), int(positions.max())
+    assert torch.equal(embeds[0, first - 1], model.bev_markers.weight[0].detach())
+    assert torch.equal(embeds[0, last + 1], model.bev_markers.weight[1].detach())
     others = torch.ones(ids.shape[1], dtype=torch.bool)
-    others[s.start - 1 : s.stop + 1] = False
+    others[first - 1 : last + 2] = False
     assert torch.equal(embeds[0, others], table[ids[0, others]])
     with pytest.raises(ValueError, match="placeholders"):
         model._embed(ids, tokens[:, :-1])
+
+
+def test_view_groups_partition_the_grid_by_the_rigs_sectors():
+    grid = BevGrid(10, 10)
+    groups = view_groups(grid)
+    assert [view for view, _ in groups] == [
+        "front", "front right", "back right", "back", "back left", "front left"
+    ]  # fmt: skip
+    cells = np.concatenate([c for _, c in groups])
+    assert sorted(cells.tolist()) == list(range(grid.num_cells))  # each cell exactly once
+    rig = make_rig()
+    sectors = ViewSectors.from_calibration({c.name: (c.K, c.T_ego_from_cam, c.width) for c in rig.values()})
+    centers = grid.cell_centers_ego().reshape(-1, 2)
+    for view, group in groups:
+        assert {sectors.view_of_point(*centers[i]) for i in group} == {view}
+    # Row 0 is the far front and column 0 the far left; the back camera's 110 degrees reach the corners.
+    by_view = dict(groups)
+    assert 0 in by_view["front left"] and 9 in by_view["front right"] and 99 in by_view["back"]
+
+
+def test_views_layout_puts_each_views_tokens_after_its_name(llm):
+    views = make_model(llm, layout=BevLayout.VIEWS)
+    raster = make_model(llm)
+    tok, ids = views.tokenizer, views.prefix_ids
+    assert ids.count(views.bev_context_id) == N and ids[-1] == tok.convert_tokens_to_ids(BEV_CLOSE)
+    # Walk the block: each label's text, then as many placeholders as its view has cells, in order.
+    positions = views.bev_positions
+    for view, cells in view_groups(BevGrid(*GRID)):
+        slots = positions[torch.from_numpy(cells)]  # where this view's cells sit, in grid order
+        assert torch.equal(slots, torch.arange(int(slots[0]), int(slots[0]) + len(cells)))
+        before = tok.decode(ids[int(slots[0]) - 8 : int(slots[0])])
+        assert before.endswith(f"{view}:") and ids[int(slots[0]) - 1] != views.bev_context_id
+    # The same BEV tokens reach the same cells: read back through bev_positions they are in grid order.
+    tokens = bev_tokens(raster)
+    seq = torch.tensor([ids + views.question_ids(QUESTION)])
+    assert torch.equal(views._embed(seq, tokens)[0, positions], tokens[0])
+    # Answering on the cached prefix and from the tokens agree, and the captured attention is the
+    # scored sequence's attention read in grid order.
+    a = views.answer(tokens, QUESTION, max_new_tokens=4)
+    b = views.answer(views.prefill(tokens), QUESTION, max_new_tokens=4)
+    assert a.token_ids == b.token_ids
+    torch.testing.assert_close(a.attention, b.attention, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():
+        scored = views.score_answer(tokens, QUESTION, a.token_ids, output_attentions=True)
+    for layer, attn in enumerate(scored.attentions):  # (1, heads, L, L)
+        expected = attn[0][:, scored.query_positions][..., positions]  # (heads, T, N)
+        torch.testing.assert_close(
+            a.attention[:, layer].flatten(-2), expected.transpose(0, 1), atol=1e-5, rtol=1e-4
+        )
+
+
+def test_views_layout_needs_bev_tokens(llm):
+    config = BevLmConfig(bev_channels=C, tokens=TokenSource.IMAGE, bev_layout=BevLayout.VIEWS)
+    with pytest.raises(ValueError, match="raster"):
+        BevLM(None, llm, config)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,7 +498,7 @@ def test_captured_attention_rows_sum_to_one_and_match_hf_eager(model):
     queries = ours.query_positions
     for layer, (hf, mine) in enumerate(zip(full, ours.attentions, strict=True)):  # (1, heads, L, L)
         torch.testing.assert_close(mine, hf, atol=1e-5, rtol=1e-4)
-        expected = hf[0][:, queries][..., model.bev_slice]  # (heads, T, N)
+        expected = hf[0][:, queries][..., model.bev_positions]  # (heads, T, N)
         got = a.attention[:, layer].flatten(-2)  # (T, heads, N)
         torch.testing.assert_close(got, expected.transpose(0, 1), atol=1e-5, rtol=1e-4)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from model.assemble import load_detector
+from model.assemble import load_bevlm, load_detector
 from model.bev.planner import Command, driving_command, future_waypoints
 from model.config import ConfigError, apply_overrides, config_to_dict
 from model.data.existence_query import parse_existence_question
@@ -25,6 +26,8 @@ from model.data.geometry import make_transform, rot_z
 from model.data.split import DataConfig, TrainSplit
 from model.data.world.__main__ import main as generate_main
 from model.lm.checkpoint import read_checkpoint_info
+from model.lm.llm import TinySpec, load_llm
+from model.lm.projector import BevLayout
 from model.train.__main__ import main as train_main
 from model.train.config import OptimConfig, TrainConfig, load_config, tiny_preset
 from model.train.loop import STATE_DIR, checkpoint_dirs, lr_factor
@@ -470,6 +473,28 @@ def test_align_with_sector_swaps_trains(chain, tmp_path):
     align = {"sector_swap": 1.0, "loop": {"global_batch": 2}}
     rows = _existence_align_rows(data, chain["detect"], tmp_path, align, steps=3)
     assert all(r["knockouts"] == 0 for r in rows) and sum(r["swaps"] for r in rows) > 0
+
+
+def test_align_with_the_views_layout_saves_and_reloads_it(split_dir, chain, tmp_path):
+    config = write_config(tmp_path / "c.json", {"model": {"bev_layout": "views"}})
+    out = tmp_path / "views"
+    assert (
+        train(
+            "align", split_dir, out, "--init", str(chain["detect"]), "--config", str(config), "--steps", "1"
+        )
+        == 0
+    )
+    assert read_checkpoint_info(out).config["model"]["bev_layout"] == "views"
+    loaded = load_bevlm("views", out, load_llm(TinySpec()))
+    prompt = loaded.model.tokenizer.decode(loaded.model.prefix_ids)
+    assert "front left:" in prompt and "back:" in prompt
+    # A checkpoint from before the field existed reads as the raster layout it was trained with.
+    old = tmp_path / "old"
+    shutil.copytree(out, old, ignore=shutil.ignore_patterns(STATE_DIR))
+    meta = json.loads((old / "config.json").read_text())
+    del meta["config"]["model"]["bev_layout"]
+    (old / "config.json").write_text(json.dumps(meta))
+    assert load_bevlm("old", old, load_llm(TinySpec())).model.config.bev_layout is BevLayout.RASTER
 
 
 @pytest.mark.parametrize("field", ["sector_knockout", "sector_swap"])

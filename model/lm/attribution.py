@@ -126,7 +126,7 @@ def relevancy_rows(weighted: Sequence[torch.Tensor], query_positions: torch.Tens
 def _bev_maps(rows: torch.Tensor, model: BevLM) -> tuple[torch.Tensor, torch.Tensor]:
     """(T, L) rows over the sequence -> (T, h, w) BEV maps and (T,) BEV share of each row."""
     h, w = model.token_grid
-    bev = rows[:, model.bev_slice].clamp_min(0.0)
+    bev = rows[:, model.bev_positions].clamp_min(0.0)
     share = bev.sum(-1) / rows.clamp_min(0.0).sum(-1).clamp_min(1e-12)
     return bev.reshape(-1, h, w).cpu(), share.cpu()
 
@@ -244,7 +244,7 @@ def token_activation_map(
         classes = torch.tensor(sorted(set(context_ids) | set(answer.token_ids)))
         column = {int(c): k for k, c in enumerate(classes)}
         logits = (hidden @ head[classes].T).clamp_min(0.0)  # (L, K): positive class activations
-        bev_maps = logits[scored.bev_slice]  # (N, K)
+        bev_maps = logits[scored.bev_positions]  # (N, K)
         n_question = len(context_pos) - len(answer.token_ids)
         maps, shares = [], []
         for t, y in enumerate(answer.token_ids):

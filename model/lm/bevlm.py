@@ -7,15 +7,20 @@ Prompt (ChatML shown; any chat template works, and a plain format is used withou
     \n{question}<|im_end|>\n<|im_start|>assistant\n                                                <- question
     {answer}<|im_end|>                                                                             <- answer
 
+With ``bev_layout=BevLayout.VIEWS`` the block holds the same N placeholders grouped by view sector, each
+group after its view's name: ``<bev>front:<BEV_CONTEXT>...\nfront right:<BEV_CONTEXT>...</bev>``.
+
 The BEV block comes first so that everything up to and including ``</bev>`` (system prompt, user
 header, BEV tokens) is the same for every question on a sample: :meth:`BevLM.prefill` runs it once
 into a KV cache (:class:`BevPrefix`) that :meth:`BevLM.answer` reuses for each question.
 
 ``<BEV_CONTEXT>`` placeholder embeddings are replaced by the projected BEV tokens with a mask and
-``masked_scatter`` (the Hugging Face LLaVA way), so the BEV positions in the sequence are simply where
-the placeholder ids are. The learned ``<bev>``/``</bev>`` rows live in :class:`BevMarkers`, a small
-module of their own: the LLM's embedding table stays frozen and unmodified (the ids of the added
-tokens may even lie beyond it), so one loaded LLM can be shared by several BevLMs.
+``masked_scatter`` (the Hugging Face LLaVA way), taken in the prompt's order of the cells, so the BEV
+positions in the sequence are simply where the placeholder ids are; ``BevLM.bev_positions`` maps each
+token-grid cell to its place, and every map and captured attention row comes back in grid order.
+The learned ``<bev>``/``</bev>`` rows live in :class:`BevMarkers`, a small module of their own: the
+LLM's embedding table stays frozen and unmodified (the ids of the added tokens may even lie beyond
+it), so one loaded LLM can be shared by several BevLMs.
 
 With ``tokens=TokenSource.IMAGE`` the same prompt carries the paper's image tokens instead (I_UniAD: the
 encoder's own six-camera features before BEV fusion, ``model.bev.image_tokens``), wrapped in the same
@@ -29,6 +34,7 @@ import enum
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tokenizers import AddedToken
@@ -39,10 +45,19 @@ from transformers.integrations.sdpa_attention import repeat_kv, sdpa_attention_f
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
 from model.bev.image_tokens import ImageTokenConfig, ImageTokenizer
+from model.data.geometry import BevGrid
 from model.data.sample import CAMERA_NAMES
 from model.lm.llm import LoadedLlm
 from model.lm.packed import at_most_threads
-from model.lm.projector import MlpProjector, ProjectorConfig, TokenDownsampler, TokenSource, grid_to_tokens
+from model.lm.projector import (
+    BevLayout,
+    MlpProjector,
+    ProjectorConfig,
+    TokenDownsampler,
+    TokenSource,
+    grid_to_tokens,
+    view_groups,
+)
 
 BEV_OPEN = "<bev>"
 BEV_CLOSE = "</bev>"
@@ -77,7 +92,7 @@ BEVLM_ATTENTION = "bevlm_sdpa_capture"
 class AttentionCapture:
     """Collects, per layer, the last query's attention over ``keys``: (B, heads, len(keys))."""
 
-    def __init__(self, num_layers: int, keys: slice):
+    def __init__(self, num_layers: int, keys: torch.Tensor | slice):  # keys: (K,) sequence indices
         self.keys = keys
         self.rows: list[torch.Tensor | None] = [None] * num_layers
 
@@ -205,6 +220,9 @@ class BevLmConfig:
     # pooled to (None: unpooled). ``projector.downsample``/``token_grid`` then go unused.
     image_hw: tuple[int, int] = (7, 13)
     image_token_grid: tuple[int, int] | None = (3, 6)
+    # Metres the encoder's grid covers along ego x and y: where each token lies, for ``BevLayout.VIEWS``.
+    bev_xy_range: tuple[tuple[float, float], tuple[float, float]] = ((-51.2, 51.2), (-51.2, 51.2))
+    bev_layout: BevLayout = BevLayout.RASTER
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
@@ -238,7 +256,7 @@ class ScoredAnswer:
     # per layer (B, heads, L, L) softmax attention over the whole sequence; None unless requested
     attentions: tuple[torch.Tensor, ...] | None
     query_positions: torch.Tensor  # (T,) sequence index of the query that predicts each answer token
-    bev_slice: slice  # sequence indices of the BEV tokens
+    bev_positions: torch.Tensor  # (N,) sequence index of each BEV token, in token-grid order
     # (B, L, hidden) the LLM's last hidden state (after its final norm, what the LM head reads); None
     # unless requested
     hidden: torch.Tensor | None = None
@@ -283,6 +301,8 @@ class BevLM(nn.Module):
                 )
             self.image_tokenizer = ImageTokenizer(ImageTokenConfig(config.bev_channels, grid))
             projector_in = config.bev_channels
+            if config.bev_layout is not BevLayout.RASTER:
+                raise ValueError("image tokens are laid out by camera already; bev_layout must be raster")
         self.projector = MlpProjector(projector_in, llm.hidden_size)
         self.llm = llm.model
         self.tokenizer = llm.tokenizer
@@ -327,9 +347,10 @@ class BevLM(nn.Module):
         return int(self.llm.config.get_text_config().num_hidden_layers)
 
     @property
-    def bev_slice(self) -> slice:
-        """Sequence indices of the BEV tokens (the same in every prompt)."""
-        return slice(self._bev_start, self._bev_start + self.num_bev_tokens)
+    def bev_positions(self) -> torch.Tensor:
+        """(N,) the sequence index of each BEV token, in token-grid order (the same in every prompt), so
+        ``x[..., model.bev_positions]`` reads a sequence axis as the token grid."""
+        return self._bev_positions
 
     def train(self, mode: bool = True) -> BevLM:
         super().train(mode)
@@ -387,9 +408,20 @@ class BevLM(nn.Module):
 
     # ----- prompt pieces
 
+    def _bev_groups(self) -> list[tuple[str, np.ndarray]]:
+        """(label text, row-major token indices) of each group of the BEV block, in prompt order."""
+        n = self.num_bev_tokens
+        if self.config.bev_layout is BevLayout.RASTER:
+            return [("", np.arange(n))]
+        (x_range, y_range), (h, w) = self.config.bev_xy_range, self.token_grid
+        return [(f"{view}:", cells) for view, cells in view_groups(BevGrid(h, w, x_range, y_range))]
+
     def _build_prompt_layout(self) -> None:
         tok, n = self.tokenizer, self.num_bev_tokens
-        bev_block = BEV_OPEN + BEV_CONTEXT * n + BEV_CLOSE
+        groups = self._bev_groups()
+        bev_block = (
+            BEV_OPEN + "\n".join(label + BEV_CONTEXT * len(cells) for label, cells in groups) + BEV_CLOSE
+        )
         if tok.chat_template:
             system = {"role": "system", "content": self.config.system_prompt}
             user = {"role": "user", "content": bev_block + "\n" + _QUESTION_SENTINEL}
@@ -413,7 +445,12 @@ class BevLM(nn.Module):
         self._prefix_ids = self._encode_template(prefix_text)
         if self._prefix_ids.count(self.bev_context_id) != n:
             raise ValueError("the tokenizer did not keep <BEV_CONTEXT> as one token")
-        self._bev_start = self._prefix_ids.index(self.bev_context_id)
+        # The k-th placeholder of the prompt holds token-grid cell _slot_cells[k]; cell i sits at sequence
+        # index _bev_positions[i].
+        self._slot_cells = torch.from_numpy(np.concatenate([cells for _, cells in groups]))  # (N,)
+        slots = torch.tensor([i for i, t in enumerate(self._prefix_ids) if t == self.bev_context_id])
+        self._bev_positions = torch.empty_like(slots)
+        self._bev_positions[self._slot_cells] = slots
         # The answer ends at the template's end-of-turn token (ChatML: <|im_end|>) or at EOS.
         end_ids = self._encode_template(answer_after)
         stop = {end_ids[0]} if end_ids else set()
@@ -483,7 +520,8 @@ class BevLM(nn.Module):
                 f"in a batch of {ids.shape[0]} (expected {self.num_bev_tokens} per sequence)"
             )
         mask = placeholder[..., None].expand_as(embeds)
-        return embeds.masked_scatter(mask, bev_tokens.to(embeds.dtype))
+        in_prompt_order = bev_tokens[:, self._slot_cells.to(bev_tokens.device)]  # (B, N, hidden)
+        return embeds.masked_scatter(mask, in_prompt_order.to(embeds.dtype))
 
     def _check_single(self, bev_tokens: torch.Tensor) -> None:
         if bev_tokens.dim() != 3 or bev_tokens.shape[0] != 1 or bev_tokens.shape[1] != self.num_bev_tokens:
@@ -626,7 +664,7 @@ class BevLM(nn.Module):
         finished = False
         step = self._decode_step
         for _ in range(max_new_tokens):
-            capture = AttentionCapture(self.num_layers, self.bev_slice) if capture_attention else None
+            capture = AttentionCapture(self.num_layers, self._bev_positions) if capture_attention else None
             masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
             fused = step is not None and embeds.shape[1] == 1
             if fused:  # one token: the fused 4-bit step
@@ -723,7 +761,7 @@ class BevLM(nn.Module):
             logprobs=logprobs,
             attentions=tuple(out.attentions) if output_attentions else None,
             query_positions=query_positions,
-            bev_slice=self.bev_slice,
+            bev_positions=self._bev_positions,
             hidden=out.last_hidden_state if output_hidden else None,
             sequence_ids=tuple(seq),
             question_slice=slice(

@@ -376,7 +376,7 @@ class DecodeStep:
         return sum(m.nbytes for ly in self.layers for m in (ly.qkv, ly.o, ly.gate_up, ly.down))
 
     def __call__(
-        self, x: torch.Tensor, position: int, cache, capture_keys: slice | None = None
+        self, x: torch.Tensor, position: int, cache, capture_keys: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         """``x`` (1, hidden) float32, the input embedding of the token at ``position``; ``cache`` the
         answer's KV cache, extended by this token. Returns the last hidden state (1, hidden), after the

@@ -1,6 +1,7 @@
 """BEV feature map -> LLM tokens: the five token downsamplers of the paper's ablation (Table
 "Ablation on BEV Token Downsampling") and InternVL's MLP projector {LayerNorm, Linear, GELU, Linear};
-and :class:`TokenSource`, the choice between BEV tokens and image tokens that the projector reads.
+and :class:`TokenSource`, the choice between BEV tokens and image tokens that the projector reads, and
+:class:`BevLayout`, how the BEV tokens are laid out in the prompt.
 
 Tokens are the downsampled grid flattened row-major, so token ``i`` is cell ``(i // cols, i % cols)``
 of the token grid, with the project's BEV orientation (row 0 = far front, col 0 = far left).
@@ -16,12 +17,47 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from model.data.geometry import VIEW_NAMES, BevGrid, ViewSectors
+from model.data.rig import make_rig
+
+# The prompt's order of the view groups: clockwise from the front, as the cameras sit round the car.
+_VIEW_ORDER = (
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_RIGHT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_FRONT_LEFT",
+)
+
 
 class TokenSource(enum.Enum):
     """What the LLM reads about the scene."""
 
     BEV = "bev"  # the BEV grid through a downsampler (BEVLM)
     IMAGE = "image"  # the encoder's coarsest FPN level of the six cameras (the paper's I_UniAD tokens)
+
+
+class BevLayout(enum.Enum):
+    """Where each BEV token sits in the prompt. Tokens keep their grid order everywhere else (maps,
+    knock-out masks, ``tokens_replaced``); only the prompt's order and its text labels differ."""
+
+    RASTER = "raster"  # one block, row-major (token i at the block's i-th place)
+    # Grouped by the nominal rig's view sector of the cell centre, each group after its view's name as
+    # text ("front left:"), in the question's own words. A frozen LLM can then find the asked view by
+    # matching words, as it would in text, instead of learning which sequence places lie front left.
+    VIEWS = "views"
+
+
+def view_groups(token_grid: BevGrid) -> list[tuple[str, np.ndarray]]:
+    """(view name, row-major cell indices on ``token_grid``) for each view sector of the generated
+    world's rig (nuScenes' mounting) that holds a cell centre, clockwise from the front. Every cell lies in
+    exactly one group. A fixed rig, not each sample's calibration: the layout is part of the model."""
+    rig = make_rig()
+    sectors = ViewSectors.from_calibration({c.name: (c.K, c.T_ego_from_cam, c.width) for c in rig.values()})
+    views = [VIEW_NAMES[camera] for camera in _VIEW_ORDER]
+    groups = [(view, np.flatnonzero(sectors.sector_mask(token_grid, view).ravel())) for view in views]
+    return [(view, cells) for view, cells in groups if cells.size]
 
 
 class Downsample(enum.Enum):
