@@ -59,6 +59,7 @@ def bevlm_config(model: ModelConfig) -> BevLmConfig:
         bev_hw=(grid.rows, grid.cols),
         bev_xy_range=(grid.x_range, grid.y_range),
         bev_layout=model.bev_layout,
+        occupancy_tokens=model.occupancy_tokens,
         projector=model.projector,
         tokens=model.tokens,
         image_hw=model.image_feature_hw,
@@ -66,10 +67,14 @@ def bevlm_config(model: ModelConfig) -> BevLmConfig:
     )
 
 
-def build_bevlm(config: ModelConfig, llm: LoadedLlm, with_encoder: bool = True) -> BevLM:
+def build_bevlm(
+    config: ModelConfig, llm: LoadedLlm, with_encoder: bool = True, detection: DetectionHead | None = None
+) -> BevLM:
     """Encoder (unless ``with_encoder`` is False: a stage that holds its encoder apart) + downsampler +
-    projector on ``llm``, with weights from the current RNG."""
-    return BevLM(BevEncoder(config.encoder) if with_encoder else None, llm, bevlm_config(config))
+    projector on ``llm``, with weights from the current RNG. ``detection``: the head whose occupancy
+    ``model.occupancy_tokens`` reads (the caller loads and trains it; ignored otherwise)."""
+    encoder = BevEncoder(config.encoder) if with_encoder else None
+    return BevLM(encoder, llm, bevlm_config(config), detection if config.occupancy_tokens else None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -158,16 +163,26 @@ def load_bevlm(name: str, directory: Path, llm: LoadedLlm) -> LoadedBevLm:
     try:
         info = read_checkpoint_info(directory)
         config = checkpoint_model_config(info)
-        model = build_bevlm(config, llm)
+        # Occupancy tokens read the detection head: the BevLM is built on the instance that loads it.
+        detection = DetectionHead(config.detection) if config.occupancy_tokens else None
+        model = build_bevlm(config, llm, detection=detection)
         modules: dict[str, nn.Module] = dict(model.trainable_modules())
         heads: dict[str, nn.Module] = {}
         for extra in set(info.modules) - set(modules):
-            head = build_head(extra, info, config)
+            head = (
+                detection
+                if extra == "detection" and detection is not None
+                else build_head(extra, info, config)
+            )
             if head is None:
                 raise ModelLoadError(
                     f"--{name} {directory}: checkpoint holds module {extra!r}, which no BEVLM has"
                 )
             heads[extra] = head
+        if detection is not None and "detection" not in heads:
+            raise ModelLoadError(
+                f"--{name} {directory}: its tokens read the detection head's occupancy, which it lacks"
+            )
         load_checkpoint(directory, {**modules, **heads}, llm)
     except ModelLoadError:
         raise  # already names the checkpoint

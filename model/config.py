@@ -79,11 +79,20 @@ class ModelConfig:
     # BEV tokens only: their prompt layout (``model.lm.projector.BevLayout``). Raster is the default so
     # that a checkpoint saved before the field existed reads as what it was trained with.
     bev_layout: BevLayout = BevLayout.RASTER
+    # BEV tokens only: each token also carries the detection head's occupancy probabilities (one per
+    # class, and "moving") of its cells, an explicit "what covers this place" beside the BEV features.
+    # Needs the head's occupancy branch (detection.occupancy_weight > 0).
+    occupancy_tokens: bool = False
 
     def __post_init__(self) -> None:
         enc, det = self.encoder, self.detection
         if self.tokens is TokenSource.IMAGE and self.bev_layout is not BevLayout.RASTER:
             raise ConfigError("model.bev_layout applies to BEV tokens; image tokens are laid out by camera")
+        if self.occupancy_tokens and (self.tokens is not TokenSource.BEV or det.occupancy_weight <= 0):
+            raise ConfigError(
+                "model.occupancy_tokens needs BEV tokens and the detection head's occupancy branch "
+                "(model.detection.occupancy_weight > 0)"
+            )
         if det.grid != enc.grid or det.in_channels != enc.embed_dim:
             raise ConfigError(
                 "model.detection.grid and in_channels must equal model.encoder.grid and embed_dim "

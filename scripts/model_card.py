@@ -92,6 +92,16 @@ def _additions(config: dict) -> list[str]:
             "- a dense BEV occupancy branch on the detection head (ten classes and motion, binary "
             f"cross-entropy, weight {detection['occupancy_weight']:g})"
         )
+    if config["model"].get("occupancy_tokens", False):
+        out.append(
+            "- each LLM token also carries the detection head's occupancy probabilities of its cells "
+            "(ten classes and motion), appended to the BEV features before the downsampler"
+        )
+    if config["model"].get("bev_layout", "raster") == "views":
+        out.append(
+            "- the prompt groups the BEV tokens by view sector, each group after its view's name as text "
+            '("front left:"), instead of one row-major block'
+        )
     for stage in ("align", "distill"):
         section = config.get(stage, {})
         if section.get("answer_loss", "per_token") == "per_qa":

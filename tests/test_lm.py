@@ -13,8 +13,8 @@ from torch import nn
 from model.bev.backbone import BackboneConfig
 from model.bev.encoder import BevEncoder, BevEncoderConfig
 from model.bev.inputs import CameraBatch
-from model.data.geometry import BevGrid, ViewSectors
-from model.data.rig import make_rig
+from model.data.geometry import BevGrid
+from model.data.rig import make_rig, rig_view_sectors
 from model.data.sample import CAMERA_NAMES
 from model.lm.bevlm import (
     BEV_CLOSE,
@@ -252,8 +252,7 @@ def test_view_groups_partition_the_grid_by_the_rigs_sectors():
     ]  # fmt: skip
     cells = np.concatenate([c for _, c in groups])
     assert sorted(cells.tolist()) == list(range(grid.num_cells))  # each cell exactly once
-    rig = make_rig()
-    sectors = ViewSectors.from_calibration({c.name: (c.K, c.T_ego_from_cam, c.width) for c in rig.values()})
+    sectors = rig_view_sectors()
     centers = grid.cell_centers_ego().reshape(-1, 2)
     for view, group in groups:
         assert {sectors.view_of_point(*centers[i]) for i in group} == {view}

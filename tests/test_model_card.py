@@ -102,6 +102,21 @@ def test_the_forward_lift_is_named_beside_the_paper(tmp_path):
     assert "- the BEV queries start from a forward projection (Lift-Splat)" in model_card_of(saved, card_dir)
 
 
+def test_view_layout_and_occupancy_tokens_are_named_beside_the_paper(tmp_path):
+    card_dir = tmp_path / "distilled"
+    card_dir.mkdir()
+    saved = json.loads((_distilled() / "config.json").read_text(encoding="utf-8"))
+    card = model_card_of(saved, card_dir)
+    assert "by view sector" not in card and "occupancy probabilities of its cells" not in card
+    saved["config"]["model"].update(bev_layout="views", occupancy_tokens=True)
+    card = model_card_of(saved, card_dir)
+    assert (
+        "- the prompt groups the BEV tokens by view sector, each group after its view's name as text "
+        '("front left:")'
+    ) in card
+    assert "- each LLM token also carries the detection head's occupancy probabilities of its cells" in card
+
+
 def model_card_of(saved: dict, card_dir) -> str:
     (card_dir / "config.json").write_text(json.dumps(saved))
     return model_card(card_dir)

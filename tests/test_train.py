@@ -497,6 +497,63 @@ def test_align_with_the_views_layout_saves_and_reloads_it(split_dir, chain, tmp_
     assert load_bevlm("old", old, load_llm(TinySpec())).model.config.bev_layout is BevLayout.RASTER
 
 
+def test_occupancy_tokens_train_through_align_and_distill_and_reload_on_their_head(
+    split_dir, tmp_path, capsys
+):
+    model = {"detection": {"occupancy_weight": 1.0}, "occupancy_tokens": True, "bev_layout": "views"}
+    config = str(write_config(tmp_path / "c.json", {"model": model}))
+    runs = {name: tmp_path / name for name in ("detect", "align", "distill")}
+    assert train("detect", split_dir, runs["detect"], "--config", config, "--steps", "1") == 0
+    assert (
+        train(
+            "align",
+            split_dir,
+            runs["align"],
+            "--init",
+            str(runs["detect"]),
+            "--config",
+            config,
+            "--steps",
+            "1",
+        )
+        == 0
+    )
+    assert (
+        train(
+            "distill",
+            split_dir,
+            runs["distill"],
+            "--init",
+            str(runs["align"]),
+            "--config",
+            config,
+            "--steps",
+            "1",
+        )
+        == 0
+    )
+    stored = load_file(runs["distill"] / "model.safetensors")
+    # The downsampler reads the BEV channels and the eleven occupancy channels.
+    assert stored["projector.norm.weight"].shape == (16 + 11,)
+    loaded = load_bevlm("distilled", runs["distill"], load_llm(TinySpec()))
+    assert loaded.model.occupancy is loaded.detection  # the tokens read the checkpoint's own head
+    bev = torch.randn(1, 16, 8, 8)
+    with torch.no_grad():
+        tokens = loaded.model.tokens(bev)
+        loaded.detection.occupancy[-1].bias.add_(5.0)  # every cell more occupied
+        assert not torch.allclose(loaded.model.tokens(bev), tokens)
+    # An align init without occupancy tokens has another projector: the config mismatch says so.
+    plain = str(write_config(tmp_path / "plain.json", {"model": {"detection": {"occupancy_weight": 1.0}}}))
+    assert train("distill", split_dir, tmp_path / "x", "--init", str(runs["align"]), "--config", plain) != 0
+    assert "model.occupancy_tokens: True != False" in capsys.readouterr().err
+
+
+def test_occupancy_tokens_need_the_occupancy_branch(tmp_path):
+    path = write_config(tmp_path / "c.json", {"model": {"occupancy_tokens": True}})
+    with pytest.raises(ConfigError, match="occupancy_weight"):
+        load_config(path, tiny_preset())
+
+
 @pytest.mark.parametrize("field", ["sector_knockout", "sector_swap"])
 def test_sector_counterfactuals_are_probabilities(tmp_path, field):
     path = write_config(tmp_path / "c.json", {"align": {field: 1.5}})

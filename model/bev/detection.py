@@ -108,6 +108,13 @@ class DetectionHead(nn.Module):
         occupancy = self.occupancy(x) if self.occupancy is not None else None
         return DetectionOutput(heatmap=self.heatmap(x), regression=self.regression(x), occupancy=occupancy)
 
+    def occupancy_probs(self, bev: Tensor) -> Tensor:
+        """(B, C, rows, cols) BEV -> (B, 11, rows, cols) occupancy probabilities (OCCUPANCY_CHANNELS),
+        without the heatmap and regression branches."""
+        if self.occupancy is None:
+            raise ValueError("this detection head has no occupancy branch (detection.occupancy_weight = 0)")
+        return torch.sigmoid(self.occupancy(self.shared(bev)))
+
     def loss(self, pred: DetectionOutput, targets: DetectionTargets) -> DetectionLosses:
         return detection_loss(pred, targets, self.config)
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.geometry import make_transform, rot_z
+from model.data.geometry import ViewSectors, make_transform, rot_z
 
 FULL_WIDTH, FULL_HEIGHT = 1600, 900
 
@@ -51,3 +51,8 @@ def make_rig(scale: float = 1.0) -> dict[str, RigCamera]:
         R = rot_z(math.radians(yaw_deg)) @ _R_EGO_FROM_CAM_FORWARD
         rig[name] = RigCamera(name, K, make_transform(R, (x, y, z)), width, height)
     return rig
+
+
+def rig_view_sectors() -> ViewSectors:
+    """The view sectors of this rig's calibration (the same at every image scale)."""
+    return ViewSectors.from_calibration({c.name: (c.K, c.T_ego_from_cam, c.width) for c in make_rig().values()})

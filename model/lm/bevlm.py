@@ -44,6 +44,7 @@ from transformers.cache_utils import Cache, DynamicLayer
 from transformers.integrations.sdpa_attention import repeat_kv, sdpa_attention_forward
 from transformers.masking_utils import AttentionMaskInterface, sdpa_mask
 
+from model.bev.detection import OCCUPANCY_CHANNELS, DetectionHead
 from model.bev.image_tokens import ImageTokenConfig, ImageTokenizer
 from model.data.geometry import BevGrid
 from model.data.sample import CAMERA_NAMES
@@ -223,6 +224,10 @@ class BevLmConfig:
     # Metres the encoder's grid covers along ego x and y: where each token lies, for ``BevLayout.VIEWS``.
     bev_xy_range: tuple[tuple[float, float], tuple[float, float]] = ((-51.2, 51.2), (-51.2, 51.2))
     bev_layout: BevLayout = BevLayout.RASTER
+    # BEV tokens only: append the detection head's occupancy probabilities (OCCUPANCY_CHANNELS, one per
+    # class and "moving") to the BEV features before the downsampler, so each token also says which
+    # classes cover its cells. The BevLM is then built with that head.
+    occupancy_tokens: bool = False
 
 
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
@@ -279,7 +284,15 @@ class BevLM(nn.Module):
     """Encoder (a ``BevEncoder``, or any module mapping a batch to (B, C, H, W) for BEV tokens),
     downsampler (BEV tokens) or image tokenizer (image tokens), projector, frozen LLM."""
 
-    def __init__(self, encoder: nn.Module | None, llm: LoadedLlm, config: BevLmConfig = BevLmConfig()):
+    def __init__(
+        self,
+        encoder: nn.Module | None,
+        llm: LoadedLlm,
+        config: BevLmConfig = BevLmConfig(),
+        occupancy: DetectionHead | None = None,
+    ):
+        """``occupancy``: the detection head whose occupancy branch ``config.occupancy_tokens`` reads
+        (trained and saved with the detection head, not as a BevLM module)."""
         super().__init__()
         self.config = config
         self.llm_info = llm
@@ -287,11 +300,13 @@ class BevLM(nn.Module):
         # Exactly one of the two is set, by ``config.tokens``.
         self.downsampler: TokenDownsampler | None = None
         self.image_tokenizer: ImageTokenizer | None = None
+        if config.occupancy_tokens and (config.tokens is not TokenSource.BEV or occupancy is None):
+            raise ValueError("occupancy tokens need BEV tokens and the detection head that reads them")
+        self.occupancy = occupancy if config.occupancy_tokens else None
         if config.tokens is TokenSource.BEV:
             proj = config.projector
-            self.downsampler = TokenDownsampler(
-                proj.downsample, config.bev_channels, config.bev_hw, proj.token_grid
-            )
+            channels = config.bev_channels + (len(OCCUPANCY_CHANNELS) if config.occupancy_tokens else 0)
+            self.downsampler = TokenDownsampler(proj.downsample, channels, config.bev_hw, proj.token_grid)
             projector_in = self.downsampler.out_channels
         else:
             grid = config.image_token_grid
@@ -403,6 +418,10 @@ class BevLM(nn.Module):
         H, W = self.config.bev_hw
         if features.dim() != 4 or tuple(features.shape[1:]) != (C, H, W):
             raise ValueError(f"expected BEV features (B, {C}, {H}, {W}), got {tuple(features.shape)}")
+        if self.occupancy is not None:
+            features = torch.cat(
+                [features, self.occupancy.occupancy_probs(features)], dim=1
+            )  # (B, C+11, H, W)
         grid = self.downsampler(features)  # (B, C', h, w)
         return self.projector(grid_to_tokens(grid)).to(self._llm_dtype)  # (B, N, hidden)
 

@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.data.geometry import VIEW_NAMES, BevGrid, ViewSectors
-from model.data.rig import make_rig
+from model.data.geometry import VIEW_NAMES, BevGrid
+from model.data.rig import rig_view_sectors
 
 # The prompt's order of the view groups: clockwise from the front, as the cameras sit round the car.
 _VIEW_ORDER = (
@@ -53,8 +53,7 @@ def view_groups(token_grid: BevGrid) -> list[tuple[str, np.ndarray]]:
     """(view name, row-major cell indices on ``token_grid``) for each view sector of the generated
     world's rig (nuScenes' mounting) that holds a cell centre, clockwise from the front. Every cell lies in
     exactly one group. A fixed rig, not each sample's calibration: the layout is part of the model."""
-    rig = make_rig()
-    sectors = ViewSectors.from_calibration({c.name: (c.K, c.T_ego_from_cam, c.width) for c in rig.values()})
+    sectors = rig_view_sectors()
     views = [VIEW_NAMES[camera] for camera in _VIEW_ORDER]
     groups = [(view, np.flatnonzero(sectors.sector_mask(token_grid, view).ravel())) for view in views]
     return [(view, cells) for view, cells in groups if cells.size]

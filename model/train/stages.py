@@ -140,7 +140,7 @@ def read_init(path: Path, config: TrainConfig, stage: str, needs: tuple[str, ...
     init_config = apply_overrides(TrainConfig(), train_saved, f"{path}/{CONFIG_FILE}: config")
     keys = ["encoder", "detection", "history"]
     if "projector" in info.modules and stage != "rand-aux":
-        keys += ["projector", "llm", "tokens", "image_token_grid"]
+        keys += ["projector", "llm", "tokens", "image_token_grid", "occupancy_tokens"]
     diffs = [
         d
         for key in keys
@@ -443,7 +443,7 @@ class AlignStage(_QAStage):
         self.llm = load_llm_for(config.model)
         self.encoder = BevEncoder(config.model.encoder)
         self.detection = DetectionHead(config.model.detection)
-        self.bevlm = build_bevlm(config.model, self.llm, with_encoder=False)
+        self.bevlm = build_bevlm(config.model, self.llm, with_encoder=False, detection=self.detection)
         loaded = {"encoder": self.encoder, "detection": self.detection}
         has_projector = "projector" in init.modules  # re-aligning an aligned model
         if has_projector:
@@ -567,7 +567,7 @@ class DistillStage(_QAStage):
         self.llm = llm
         self.encoder = BevEncoder(config.model.encoder)
         self.detection = DetectionHead(config.model.detection)
-        self.bevlm = build_bevlm(config.model, llm, with_encoder=False)
+        self.bevlm = build_bevlm(config.model, llm, with_encoder=False, detection=self.detection)
         loaded: dict[str, nn.Module] = {"encoder": self.encoder, "detection": self.detection}
         projector_modules = dict(self.bevlm.trainable_modules())
         if "projector" in init.modules:
@@ -695,7 +695,9 @@ class PlanStage(_StageBase):
         llm = None
         if "projector" in init.modules:
             llm = load_llm_for(config.model)  # to shape the projector and markers, and check its hash
-            self.riders.update(build_bevlm(config.model, llm, with_encoder=False).trainable_modules())
+            detection = self.riders.get("detection")
+            bevlm = build_bevlm(config.model, llm, with_encoder=False, detection=detection)  # type: ignore[arg-type]
+            self.riders.update(bevlm.trainable_modules())
         unknown = set(init.modules) - set(self.riders)
         if unknown:
             raise ConfigError(f"plan: --init {init.path} holds modules {sorted(unknown)} plan cannot carry")
