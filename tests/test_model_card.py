@@ -32,10 +32,11 @@ def test_committed_card_is_a_fresh_render(directory):
 
 
 def _distilled() -> Path:
-    for directory in CARDS:
-        if (directory / "config.json").is_file() and directory.name == "distilled":
-            return directory
-    pytest.skip("no distilled checkpoint with a card in this checkout")
+    # The shipped one: a candidate or ablation beside it may carry the options these tests switch on.
+    directory = REPO / "checkpoints" / "distilled"
+    if not (directory / "config.json").is_file() or not (directory / "MODEL_CARD.md").is_file():
+        pytest.skip("no shipped distilled checkpoint with a card in this checkout")
+    return directory
 
 
 def test_optional_records_come_and_go_with_their_files(tmp_path):
