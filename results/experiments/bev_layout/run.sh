@@ -3,6 +3,7 @@
 #   views:            60 more align steps from the shipped baseline with the tokens grouped by view sector;
 #   views_occupancy:  the shipped recipe's align (240 steps) from the shipped detect stage, with the view
 #                     layout and the detection head's occupancy in every token;
+#   occupancy:        the same align with the occupancy tokens alone (raster layout), to separate the two;
 # then python -m model.eval.sector_test on each, and the candidate pair (checkpoints/candidate/) from the latter.
 # Run from the repository root with data/train (80 scenes of 5 s) and data/val as train_shipped.sh makes them.
 set -euo pipefail
@@ -29,7 +30,7 @@ PYEOF
 }
 [ -f runs/init_noplan/config.json ] || strip runs/init_noplan encoder detection downsampler projector bev_markers
 [ -f runs/detect_only/config.json ] || strip runs/detect_only encoder detection
-for spec in views:runs/init_noplan views_occupancy:runs/detect_only; do
+for spec in views:runs/init_noplan views_occupancy:runs/detect_only occupancy:runs/detect_only; do
   n=${spec%%:*}; init=${spec#*:}
   resume=""; [ -d runs/$n/align ] && resume="--resume"
   [ -f runs/$n/align/model.safetensors ] && [ ! -d runs/$n/align/train_state ] || \
@@ -41,7 +42,6 @@ done
 C="--data data/train --val data/val --config $E/views_occupancy/config.json"
 [ -f runs/vo_distill/model.safetensors ] && [ ! -d runs/vo_distill/train_state ] || \
   $PY -m model.train distill $C --out runs/vo_distill --init runs/views_occupancy/align
-$PY -m model.eval.sector_test runs/vo_distill --val data/val --maps mean tam > $E/sector_vo_distill.json
 $PY -m model.train plan $C --out runs/vo_candidate/baseline --init runs/views_occupancy/align
 $PY -m model.train plan $C --out runs/vo_candidate/distilled --init runs/vo_distill
 mkdir -p checkpoints/candidate
@@ -50,3 +50,4 @@ for n in baseline distilled; do
 done
 cp checkpoints/distilled/stage_check.json checkpoints/candidate/distilled/  # the same detect stage
 $PY scripts/model_card.py checkpoints/candidate/baseline checkpoints/candidate/distilled
+$PY -m model.eval.sector_test checkpoints/candidate/distilled --val data/val --maps mean tam > $E/sector_candidate_distilled.json
