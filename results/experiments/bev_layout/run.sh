@@ -4,6 +4,7 @@
 #   views_occupancy:  the shipped recipe's align (240 steps) from the shipped detect stage, with the view
 #                     layout and the detection head's occupancy in every token;
 #   occupancy:        the same align with the occupancy tokens alone (raster layout), to separate the two;
+#   views_240:        the same align with the views layout alone;
 # then python -m model.eval.sector_test on each, and the candidate pair (checkpoints/candidate/) from the latter.
 # Run from the repository root with data/train (80 scenes of 5 s) and data/val as train_shipped.sh makes them.
 set -euo pipefail
@@ -30,7 +31,7 @@ PYEOF
 }
 [ -f runs/init_noplan/config.json ] || strip runs/init_noplan encoder detection downsampler projector bev_markers
 [ -f runs/detect_only/config.json ] || strip runs/detect_only encoder detection
-for spec in views:runs/init_noplan views_occupancy:runs/detect_only occupancy:runs/detect_only; do
+for spec in views:runs/init_noplan views_occupancy:runs/detect_only occupancy:runs/detect_only views_240:runs/detect_only; do
   n=${spec%%:*}; init=${spec#*:}
   resume=""; [ -d runs/$n/align ] && resume="--resume"
   [ -f runs/$n/align/model.safetensors ] && [ ! -d runs/$n/align/train_state ] || \
