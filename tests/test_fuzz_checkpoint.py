@@ -41,6 +41,7 @@ from model.lm.checkpoint import (
     LlmRef,
     load_checkpoint,
     save_checkpoint,
+    save_module_subset,
 )
 from model.lm.llm import LoadedLlm, TinySpec, load_llm
 from model.train.config import tiny_preset
@@ -198,6 +199,31 @@ def try_load(ckpt: Ckpt) -> CheckpointError | None:
 
 def test_pristine_checkpoint_loads(ckpt: Ckpt) -> None:
     assert try_load(ckpt) is None
+
+
+def test_a_module_subset_loads_as_its_own_checkpoint(ckpt: Ckpt, tmp_path: Path) -> None:
+    # The init of a stage that trains the other modules anew: the kept module's exact tensors, the same
+    # LLM reference and config, and a strict load that wants just that module.
+    subset = save_module_subset(ckpt.pristine, tmp_path / "encoder_only", ["encoder"])
+    encoder = small_modules(1)["encoder"]
+    info = load_checkpoint(subset, {"encoder": encoder})
+    assert info.modules == ("encoder",) and info.config == {"lr": 0.1}
+    assert info.llm == LlmRef("tiny", "ab" * 32)
+    stored = {k.removeprefix("encoder."): v for k, v in ckpt.tensors.items() if k.startswith("encoder.")}
+    assert all(torch.equal(encoder.state_dict()[k], v) for k, v in stored.items())
+    with pytest.raises(CheckpointError, match="not \\['planner'\\]"):
+        save_module_subset(ckpt.pristine, tmp_path / "planner", ["planner"])
+    assert not (tmp_path / "planner").exists()
+
+
+def test_a_module_subset_of_a_torn_checkpoint_is_refused(ckpt: Ckpt, tmp_path: Path) -> None:
+    torn = tmp_path / "torn"
+    shutil.copytree(ckpt.pristine, torn)
+    data = bytearray((torn / WEIGHTS_FILE).read_bytes())
+    data[-1] ^= 0xFF
+    (torn / WEIGHTS_FILE).write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="do not match the sha256"):
+        save_module_subset(torn, tmp_path / "out", ["encoder"])
 
 
 def expected_config_problem(meta: Any, ckpt: Ckpt) -> str | None:

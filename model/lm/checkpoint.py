@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -91,7 +91,13 @@ def save_checkpoint(
             # clone: safetensors refuses tensors that share storage (views, tied weights)
             tensors[f"{name}.{key}"] = tensor.detach().cpu().contiguous().clone()
     llm_ref = LlmRef(llm.name, llm.content_hash) if isinstance(llm, LoadedLlm) else llm
+    return _write(directory, tensors, list(modules), llm_ref, to_jsonable(config))
 
+
+def _write(
+    directory: Path, tensors: dict[str, torch.Tensor], modules: list[str], llm: LlmRef | None, config: Any
+) -> Path:
+    """The one writer of a checkpoint directory: weights, then config.json with their sha256."""
     if directory.exists() and not (directory / CONFIG_FILE).is_file():
         raise FileExistsError(f"{directory} exists and is not a checkpoint; refusing to replace it")
     with staging_dir(directory) as tmp:
@@ -99,14 +105,28 @@ def save_checkpoint(
         meta = {
             "format": FORMAT,
             "version": VERSION,
-            "modules": list(modules),
+            "modules": modules,
             "weights_sha256": file_sha256(tmp / WEIGHTS_FILE),
-            "llm": None if llm_ref is None else dataclasses.asdict(llm_ref),
-            "config": to_jsonable(config),
+            "llm": None if llm is None else dataclasses.asdict(llm),
+            "config": config,
         }
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
         swap_dir(tmp, directory)
     return directory
+
+
+def save_module_subset(source: Path, directory: Path, names: Sequence[str]) -> Path:
+    """Write to ``directory`` a checkpoint holding only the modules ``names`` of the checkpoint at
+    ``source``, with its LLM reference and config: the init of a stage that trains the other modules
+    anew (align from a detect stage's encoder and head). The source's config and weights sha256 are
+    checked as loading checks them; a name it does not hold raises :class:`CheckpointError`."""
+    info = read_checkpoint_info(source)
+    missing = sorted(set(names) - set(info.modules))
+    if missing:
+        raise CheckpointError(f"{info.path}: holds modules {sorted(info.modules)}, not {missing}")
+    tensors = {k: v for k, v in load_file(_checked_weights(info)).items() if k.split(".", 1)[0] in names}
+    kept = [m for m in info.modules if m in names]
+    return _write(Path(directory), tensors, kept, info.llm, info.config)
 
 
 def read_checkpoint_info(path: Path) -> CheckpointInfo:
@@ -159,14 +179,8 @@ def _checkpoint_dir(path: Path) -> Path:
     raise CheckpointError(f"{path}: no such checkpoint")
 
 
-def load_checkpoint(
-    path: Path, modules: Mapping[str, nn.Module], llm: LoadedLlm | None = None, subset: bool = False
-) -> CheckpointInfo:
-    """Load a checkpoint into ``modules`` strictly. With ``llm``, its name and content hash must match
-    the LLM the checkpoint was trained with. With ``subset``, ``modules`` may name only some of the
-    checkpoint's modules (e.g. encoder + planner without the LLM-shaped projector); each named one
-    still loads strictly. Raises :class:`CheckpointError` before touching any module."""
-    info = read_checkpoint_info(path)
+def _checked_weights(info: CheckpointInfo) -> Path:
+    """The weights file of a checkpoint whose sha256 matches its config.json's."""
     weights_path = info.path / WEIGHTS_FILE
     if not weights_path.is_file():
         raise CheckpointError(f"{info.path}: {WEIGHTS_FILE} is missing")
@@ -176,6 +190,18 @@ def load_checkpoint(
         raise CheckpointError(f"{weights_path}: cannot read ({e.strerror or e})") from e
     if weights_sha256 != info.weights_sha256:
         raise CheckpointError(f"{weights_path}: contents do not match the sha256 in {CONFIG_FILE}")
+    return weights_path
+
+
+def load_checkpoint(
+    path: Path, modules: Mapping[str, nn.Module], llm: LoadedLlm | None = None, subset: bool = False
+) -> CheckpointInfo:
+    """Load a checkpoint into ``modules`` strictly. With ``llm``, its name and content hash must match
+    the LLM the checkpoint was trained with. With ``subset``, ``modules`` may name only some of the
+    checkpoint's modules (e.g. encoder + planner without the LLM-shaped projector); each named one
+    still loads strictly. Raises :class:`CheckpointError` before touching any module."""
+    info = read_checkpoint_info(path)
+    weights_path = _checked_weights(info)
     if llm is not None:
         if info.llm is None:
             raise CheckpointError(f"{info.path}: the checkpoint names no LLM, but {llm.name} was given")

@@ -13,24 +13,8 @@ PY=.venv/bin/python
 E=results/experiments/bev_layout
 # align takes the modules it trains: the shipped baseline without its planner (views), and without its
 # token path too (views_occupancy: the shipped detect stage's encoder and head).
-strip() {  # strip DST MODULE...: checkpoints/baseline holding only MODULE...
-  $PY - "$@" <<'PYEOF'
-import hashlib, json, shutil, sys
-from pathlib import Path
-from safetensors.torch import load_file, save_file
-src, dst, keep = Path("checkpoints/baseline"), Path(sys.argv[1]), sys.argv[2:]
-dst.mkdir(parents=True, exist_ok=True)
-save_file({k: v for k, v in load_file(src / "model.safetensors").items() if k.split(".")[0] in keep},
-          dst / "model.safetensors", metadata={"format": "bevlm-checkpoint"})
-meta = json.loads((src / "config.json").read_text())
-meta["modules"] = [m for m in meta["modules"] if m in keep]
-meta["weights_sha256"] = hashlib.sha256((dst / "model.safetensors").read_bytes()).hexdigest()
-(dst / "config.json").write_text(json.dumps(meta, indent=2) + "\n")
-shutil.copy(src / "run.json", dst / "run.json")
-PYEOF
-}
-[ -f runs/init_noplan/config.json ] || strip runs/init_noplan encoder detection downsampler projector bev_markers
-[ -f runs/detect_only/config.json ] || strip runs/detect_only encoder detection
+[ -f runs/init_noplan/config.json ] || $PY scripts/keep_modules.py checkpoints/baseline runs/init_noplan encoder detection downsampler projector bev_markers
+[ -f runs/detect_only/config.json ] || $PY scripts/keep_modules.py checkpoints/baseline runs/detect_only encoder detection
 for spec in views:runs/init_noplan views_occupancy:runs/detect_only occupancy:runs/detect_only views_240:runs/detect_only; do
   n=${spec%%:*}; init=${spec#*:}
   resume=""; [ -d runs/$n/align ] && resume="--resume"

@@ -9,20 +9,8 @@ export OMP_WAIT_POLICY=PASSIVE MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRES
 PY=.venv/bin/python
 E=results/experiments/sector_counterfactuals
 # align takes the modules it trains: the shipped baseline without its planner.
-[ -f runs/init_noplan/config.json ] || $PY - <<'PYEOF'
-import hashlib, json, shutil
-from pathlib import Path
-from safetensors.torch import load_file, save_file
-src, dst = Path("checkpoints/baseline"), Path("runs/init_noplan")
-dst.mkdir(parents=True, exist_ok=True)
-save_file({k: v for k, v in load_file(src / "model.safetensors").items() if not k.startswith("planner.")},
-          dst / "model.safetensors", metadata={"format": "bevlm-checkpoint"})
-meta = json.loads((src / "config.json").read_text())
-meta["modules"] = [m for m in meta["modules"] if m != "planner"]
-meta["weights_sha256"] = hashlib.sha256((dst / "model.safetensors").read_bytes()).hexdigest()
-(dst / "config.json").write_text(json.dumps(meta, indent=2) + "\n")
-shutil.copy(src / "run.json", dst / "run.json")
-PYEOF
+[ -f runs/init_noplan/config.json ] || \
+  $PY scripts/keep_modules.py checkpoints/baseline runs/init_noplan encoder detection downsampler projector bev_markers
 for n in ctl ko swap swap_all; do
   resume=""; [ -d runs/$n/align ] && resume="--resume"
   [ -f runs/$n/align/model.safetensors ] && [ ! -d runs/$n/align/train_state ] || \
