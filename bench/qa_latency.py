@@ -9,10 +9,12 @@ share of greedy answers on a fixed set of questions over several samples that th
 for token alike; ``recheck_share`` is the share of decoding steps whose near tie (best two logits within
 ``recheck_margin``) was decided again on the fp32 weights, and ``answers_equal_fp32_share_no_recheck``
 the agreement without that. The two paths' follow-ups and prefills are timed in turns within each repeat, so
-their ratio (``decode_speedup_vs_fp32``) is measured side by side. ``llamacpp_*`` time llama.cpp on the
-same GGUF with the same threads, through ``bench/llamacpp_decode.py`` in the venv
-``scripts/setup_llamacpp.sh`` builds; where that is not there, they are null and ``llamacpp_reason``
-says why.
+their ratio (``decode_speedup_vs_fp32``) is measured side by side; so is torch's own int4 kernel on the
+same 4-bit weights (``decode_int4pack_tokens_per_s``, ``decode_speedup_vs_int4pack``), which the default
+path replaces with ``model/lm/q4_kernel.c`` where it builds (``decode_kernel`` says which ran).
+``llamacpp_*`` time llama.cpp on the same GGUF with the same threads, through
+``bench/llamacpp_decode.py`` in the venv ``scripts/setup_llamacpp.sh`` builds; where that is not there,
+they are null and ``llamacpp_reason`` says why.
 
 Every timed answer is exactly ``--max-new-tokens`` long (``min_new_tokens``). Times are medians over
 ``--repeats`` runs after one warm-up of each path (the first call in a process pays one-off allocation
@@ -228,6 +230,10 @@ def main() -> None:
         if llm.decode.step is not None
         else f"per-layer PackedLinear ({llm.decode.why_not_fused})"
     )
+    out["decode_kernel"] = llm.decode.kernel_name
+    out["decode_kernel_missing_reason"] = llm.decode.why_no_kernel
+    # torch's own int4 kernel on the same 4-bit weights: what the C kernel is measured against.
+    llm_int4 = load_llm(SmolLM2Spec(packed=True, c_kernel=False))
 
     try:
         from model.bev.encoder import BevEncoder, BevEncoderConfig
@@ -247,6 +253,9 @@ def main() -> None:
     fp32_modules = model_fp32.trainable_modules()
     for name, module in model.trainable_modules().items():  # the same projector and markers on both
         fp32_modules[name].load_state_dict(module.state_dict())
+    model_int4 = BevLM(encoder, llm_int4, model.config)
+    for name, module in model_int4.trainable_modules().items():
+        module.load_state_dict(model.trainable_modules()[name].state_dict())
     out["bev_tokens"] = model.num_bev_tokens
 
     @torch.no_grad()
@@ -278,10 +287,18 @@ def main() -> None:
     # follow-up minus a one-token answer (the same question prefill), per extra token.
     prefix_fp32: BevPrefix = model_fp32.prefill(bev_tokens)
     model_fp32.answer(prefix_fp32, QUESTION_2, n_new, min_new_tokens=n_new)
+    prefix_int4 = model_int4.prefill(bev_tokens)
+    model_int4.answer(prefix_int4, QUESTION_2, n_new, min_new_tokens=n_new)
     timed_in_turns(
         {
             "followup_answer_s": lambda: model.answer(prefix, QUESTION_2, n_new, min_new_tokens=n_new),
             "one_token_followup_s": lambda: model.answer(prefix, QUESTION_2, 1, min_new_tokens=1),
+            "followup_int4pack_answer_s": lambda: model_int4.answer(
+                prefix_int4, QUESTION_2, n_new, min_new_tokens=n_new
+            ),
+            "one_token_followup_int4pack_s": lambda: model_int4.answer(
+                prefix_int4, QUESTION_2, 1, min_new_tokens=1
+            ),
             "followup_fp32_answer_s": lambda: model_fp32.answer(
                 prefix_fp32, QUESTION_2, n_new, min_new_tokens=n_new
             ),
@@ -363,6 +380,12 @@ def main() -> None:
             1e-9, times["followup_fp32_answer_s"] - times["one_token_followup_fp32_s"]
         )
         times["decode_speedup_vs_fp32"] = times["decode_tokens_per_s"] / times["decode_fp32_tokens_per_s"]
+        times["decode_int4pack_tokens_per_s"] = decode_steps / max(
+            1e-9, times["followup_int4pack_answer_s"] - times["one_token_followup_int4pack_s"]
+        )
+        times["decode_speedup_vs_int4pack"] = (
+            times["decode_tokens_per_s"] / times["decode_int4pack_tokens_per_s"]
+        )
         times["decode_achieved_gbs"] = packed_bytes * times["decode_tokens_per_s"] / 1e9
         times["decode_fp32_achieved_gbs"] = weight_bytes * times["decode_fp32_tokens_per_s"] / 1e9
         times["prefill_625_achieved_gflops"] = (

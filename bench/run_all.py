@@ -138,6 +138,18 @@ BENCHES: tuple[Bench, ...] = (
                 "`decode_tokens_per_s` / `decode_fp32_tokens_per_s`: the same follow-up decoded on SmolLM2's "
                 "4-bit linears and on its fp32 weights, one after the other in one process",
             ),
+            Headline(
+                "decode, torch's int4 kernel on the same weights",
+                ("decode_int4pack_tokens_per_s",),
+                "tokens/s",
+            ),
+            Headline(
+                "decode speed-up of the C kernel over torch's int4",
+                ("decode_speedup_vs_int4pack",),
+                "x",
+                "`decode_tokens_per_s` / `decode_int4pack_tokens_per_s`: the same follow-up on the same "
+                "4-bit weights, model/lm/q4_kernel.c against torch's int4pack, in turns in one process",
+            ),
             Headline("decode bandwidth bound, 4-bit path", ("bandwidth_bound_tokens_per_s",), "tokens/s"),
             Headline("greedy answers equal to the fp32 path", ("answers_equal_fp32_share",), "share"),
             Headline("the same without that recheck", ("answers_equal_fp32_share_no_recheck",), "share"),

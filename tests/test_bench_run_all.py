@@ -109,7 +109,7 @@ def test_report_has_machine_summary_side_by_side_ratios_and_every_figure():
     ratios = _section(report, "Ratios measured side by side")
     assert "qa_latency `cache_speedup`" in ratios and "overlays `speedup_vs_devkit`" in ratios
     # the two cache speed-ups, the 4-bit decode speed-up and the devkit ratio, nothing else
-    assert ratios.count("\n- ") == 4
+    assert ratios.count("\n- ") == 5
 
     qa = _section(report, "qa_latency")
     assert "every time is the median of 3 runs" in qa

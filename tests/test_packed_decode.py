@@ -37,6 +37,7 @@ from model.lm.packed import (
     pack_for_decode,
 )
 from model.lm.projector import ProjectorConfig
+from model.lm.q4_kernel import Q4Matrix
 
 REPO = Path(__file__).resolve().parents[1]
 C, BEV_HW, GRID = 8, (8, 8), (4, 4)
@@ -183,8 +184,11 @@ def test_decode_head_falls_back_to_fp32_when_the_bound_cannot_decide():
 # A tiny model, packed and not
 
 
-def kernel_weights(matrix: PackedMatrix, sizes: list[int]) -> list[torch.Tensor]:
-    """The (N, K) weights the kernel computes with (bf16 scales and zeros), split into the stacked parts."""
+def kernel_weights(matrix: PackedMatrix | Q4Matrix, sizes: list[int]) -> list[torch.Tensor]:
+    """The (N, K) weights the kernel computes with (torch's int4: bf16 scales and zeros; the C kernel:
+    Q4_1's float16 ones), split into the stacked parts."""
+    if isinstance(matrix, Q4Matrix):
+        return list(matrix.dequantize().split(sizes))
     K = matrix.packed.shape[1] * 2
     weights_t = torch.ops.aten._weight_int4pack_mm_for_cpu(
         torch.eye(K), matrix.packed, GROUP_SIZE, matrix.scales_and_zeros.float()

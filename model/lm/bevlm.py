@@ -162,20 +162,30 @@ class PreallocatedLayer(DynamicLayer):
         self.length = 0
 
     def update(self, key_states: torch.Tensor, value_states: torch.Tensor, *args, **kwargs):
-        new = key_states.shape[-2]
         if not self.is_initialized:
             self._key_buffer, self._value_buffer = key_states[..., :0, :], value_states[..., :0, :]
             self.device, self.is_initialized = key_states.device, True
+        new = key_states.shape[-2]
+        keys, values = self.make_room(new)
+        keys[..., self.length : self.length + new, :] = key_states
+        values[..., self.length : self.length + new, :] = value_states
+        self.advance(new)
+        return self.keys, self.values
+
+    def make_room(self, new: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The (B, kv_heads, capacity, head_dim) buffers, grown where ``new`` more positions do not fit.
+        The C decode step (``model.lm.packed.DecodeStep``) writes its token's key and value into them."""
         if self.length + new > self._key_buffer.shape[-2]:
             capacity = self.length + new + self.reserve
             self._key_buffer = self._grown(self._key_buffer, capacity)
             self._value_buffer = self._grown(self._value_buffer, capacity)
-        self._key_buffer[..., self.length : self.length + new, :] = key_states
-        self._value_buffer[..., self.length : self.length + new, :] = value_states
+        return self._key_buffer, self._value_buffer
+
+    def advance(self, new: int) -> None:
+        """``new`` more positions of the buffers are filled."""
         self.length += new
         self.keys = self._key_buffer[..., : self.length, :]
         self.values = self._value_buffer[..., : self.length, :]
-        return self.keys, self.values
 
     def _grown(self, buffer: torch.Tensor, capacity: int) -> torch.Tensor:
         bigger = buffer.new_empty(*buffer.shape[:2], capacity, buffer.shape[-1])

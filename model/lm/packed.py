@@ -28,6 +28,13 @@ itself in a decoding step. Its linears then stay plain ``nn.Linear`` layers, so 
 than one token (prefill, the question's tokens) runs on the dense weights. Other models keep the
 per-layer :class:`PackedLinear` path.
 
+Where a C compiler is present (the default install's machines), the fused step is instead one call of
+``model.lm.q4_kernel`` for the whole decoder: Q4_1's own float16 scales, each input rounded once to 15
+bits of its group's largest value, everything else float32, attention on the answer's KV buffers. It is
+both closer to the fp32 path (logits within ~0.01 on SmolLM2, against ~0.2 for the bf16 kernel) and
+faster (no per-operation dispatch). torch's int4 kernel stays for machines without a compiler and as
+the ``c_kernel=False`` choice of the LLM specs.
+
 The LM head is the largest single read of a step (SmolLM2: 49,152 x 576 fp32, 113 MB, 9.5 ms of a
 ~60 ms token on two cores). Its weights stay fp32 (SmolLM2's GGUF stores them, tied to the embeddings,
 as Q8_0, which the 4-bit form cannot hold), and a rounded head alone flips greedy choices (a step of
@@ -41,6 +48,8 @@ is therefore the fp32 head's.
 
 from __future__ import annotations
 
+import ctypes
+import threading
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -49,6 +58,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from transformers import PreTrainedModel
+
+from model.lm.q4_kernel import Q4Kernel, Q4Layer, Q4Matrix, Q4Shape
 
 GROUP_SIZE = 32  # weights per scale and zero, along K (GGUF's Q4_1 block)
 # Calls with more tokens than this use the dense weights (see the module docstring).
@@ -63,6 +74,11 @@ HEAD_CANDIDATES = 64
 # :attr:`DecodeWeights.recheck_margin`): the bf16 rounding moves SmolLM2's logits by a few hundredths,
 # enough to swap a near tie, and a swapped token changes the rest of the answer.
 RECHECK_MARGIN = 0.1
+# The same for the C kernel's step (model.lm.q4_kernel), whose only rounding is each input's to 15 bits
+# of its group's largest value: on SmolLM2 its logits moved by at most 0.0093 (median 0.0065) over 30
+# steps of two answers, against 0.21 for the bf16 kernel, so a tie closer than 0.05 is the only kind a
+# step could swap.
+KERNEL_RECHECK_MARGIN = 0.05
 # Threads a fused decoding step runs on (fewer than the caller's only). A step is a few hundred small
 # operations, and under OMP_WAIT_POLICY=PASSIVE (the server's and the benches' setting, so that an idle
 # server does not spin) each parallel region wakes the sleeping second thread and waits for it: on a
@@ -113,8 +129,10 @@ class Int4Groups:
         steps, the rounding Q4_1 uses. For weights that come without 4-bit integers of their own."""
         N, K = weight.shape
         groups = weight.detach().float().reshape(N, K // GROUP_SIZE, GROUP_SIZE)  # (N, G, 32)
-        low, high = groups.amin(-1), groups.amax(-1)  # (N, G)
-        scale = (high - low) / 15
+        # float16 scales and minimums, as Q4_1 stores them (and model.lm.q4_kernel holds them), chosen
+        # before the integers so that the integers are the best for the values the kernels multiply by.
+        low = groups.amin(-1).to(torch.float16).float()  # (N, G)
+        scale = ((groups.amax(-1) - low) / 15).to(torch.float16).float()
         # A constant group has no step: q = 0 and the minimum give it back exactly.
         inverse = torch.where(scale > 0, 1 / scale, torch.zeros_like(scale))
         q = ((groups - low[..., None]) * inverse[..., None]).round().clamp(0, 15)
@@ -245,6 +263,19 @@ class DecodeHead:
 # One decoding step, fused
 
 
+def stacked_bias(linears: Sequence[nn.Linear]) -> torch.Tensor | None:
+    """The biases of linears stacked along N, float32; None when none has one."""
+    biases = [linear.bias for linear in linears]
+    if all(b is None for b in biases):
+        return None
+    return torch.cat(  # a part without a bias adds zeros (Qwen2: q, k, v have one, o none)
+        [
+            b.detach().float() if b is not None else torch.zeros(linear.out_features)
+            for b, linear in zip(biases, linears, strict=True)
+        ]
+    )
+
+
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
 class PackedMatrix:
     """The linears that read the same input (q, k and v; gate and up), stacked along N in the kernel's
@@ -257,17 +288,7 @@ class PackedMatrix:
     @staticmethod
     def of(linears: Sequence[nn.Linear], groups: Sequence[Int4Groups]) -> PackedMatrix:
         packed, scales_and_zeros = _int4pack(Int4Groups.stacked(groups))
-        biases = [linear.bias for linear in linears]
-        if all(b is None for b in biases):
-            bias = None
-        else:
-            bias = torch.cat(  # a part without a bias adds zeros (Qwen2: q, k, v have one, o none)
-                [
-                    b.detach().float() if b is not None else torch.zeros(linear.out_features)
-                    for b, linear in zip(biases, linears, strict=True)
-                ]
-            )
-        return PackedMatrix(packed, scales_and_zeros, bias)
+        return PackedMatrix(packed, scales_and_zeros, stacked_bias(linears))
 
     @property
     def nbytes(self) -> int:
@@ -282,10 +303,12 @@ class PackedMatrix:
 
 @dataclass(frozen=True, eq=False)  # holds tensors: compare by identity
 class _LayerWeights:
-    qkv: PackedMatrix  # (H + 2 KV) * head_dim rows: q, then k, then v
-    o: PackedMatrix
-    gate_up: PackedMatrix  # 2 * intermediate rows: gate, then up
-    down: PackedMatrix
+    """One decoder layer's matrices, in torch's int4 form (PackedMatrix) or the C kernel's (Q4Matrix)."""
+
+    qkv: PackedMatrix | Q4Matrix  # (H + 2 KV) * head_dim rows: q, then k, then v
+    o: PackedMatrix | Q4Matrix
+    gate_up: PackedMatrix | Q4Matrix  # 2 * intermediate rows: gate, then up
+    down: PackedMatrix | Q4Matrix
     input_norm: torch.Tensor  # (hidden,) RMSNorm weights
     post_attention_norm: torch.Tensor
     eps: float
@@ -334,7 +357,9 @@ class DecodeStep:
     makes the output, so capturing it costs nothing extra. The answer's KV cache is HF's, written
     through its layers' ``update``."""
 
-    def __init__(self, model: PreTrainedModel, groups: Mapping[str, Int4Groups]):
+    def __init__(
+        self, model: PreTrainedModel, groups: Mapping[str, Int4Groups], kernel: Q4Kernel | None = None
+    ):
         problem = fused_step_problem(model)
         if problem is not None:
             raise ValueError(f"no fused decode step: {problem}")
@@ -354,10 +379,13 @@ class DecodeStep:
         self.layers: list[_LayerWeights] = []
         for i, layer in enumerate(decoder.layers):
 
-            def matrix(*names: str, layer=layer, i=i) -> PackedMatrix:
-                return PackedMatrix.of(
-                    [layer.get_submodule(n) for n in names], [groups[f"model.layers.{i}.{n}"] for n in names]
-                )
+            def matrix(*names: str, layer=layer, i=i) -> PackedMatrix | Q4Matrix:
+                linears = [layer.get_submodule(n) for n in names]
+                parts = [groups[f"model.layers.{i}.{n}"] for n in names]
+                if kernel is None:
+                    return PackedMatrix.of(linears, parts)
+                stacked = Int4Groups.stacked(parts)
+                return Q4Matrix(kernel, stacked.q, stacked.scale, stacked.minimum, stacked_bias(linears))
 
             self.layers.append(
                 _LayerWeights(
@@ -365,22 +393,52 @@ class DecodeStep:
                     o=matrix("self_attn.o_proj"),
                     gate_up=matrix("mlp.gate_proj", "mlp.up_proj"),
                     down=matrix("mlp.down_proj"),
-                    input_norm=layer.input_layernorm.weight.detach(),
-                    post_attention_norm=layer.post_attention_layernorm.weight.detach(),
+                    input_norm=layer.input_layernorm.weight.detach().float().contiguous(),
+                    post_attention_norm=layer.post_attention_layernorm.weight.detach().float().contiguous(),
                     eps=float(layer.input_layernorm.variance_epsilon),
                 )
+            )
+
+        # With the C kernel the whole step is one call (q4_kernel.c: q4_decode_step) on these structs.
+        self.kernel = kernel
+        self._lock = threading.Lock()
+        self._shape = self._structs = None
+        if kernel is not None:
+            self._shape = Q4Shape(
+                hidden=int(config.hidden_size), heads=self.heads, kv_heads=self.kv_heads,
+                head_dim=self.head_dim, intermediate=self.intermediate, scaling=scaling,
+            )  # fmt: skip
+            self._structs = (Q4Layer * len(self.layers))(
+                *[
+                    Q4Layer(
+                        qkv=ly.qkv.struct,
+                        o=ly.o.struct,
+                        gate_up=ly.gate_up.struct,
+                        down=ly.down.struct,
+                        input_norm=ly.input_norm.data_ptr(),
+                        post_norm=ly.post_attention_norm.data_ptr(),
+                        eps=ly.eps,
+                    )  # fmt: skip
+                    for ly in self.layers
+                ]
             )
 
     @property
     def nbytes(self) -> int:
         return sum(m.nbytes for ly in self.layers for m in (ly.qkv, ly.o, ly.gate_up, ly.down))
 
+    @property
+    def kernel_name(self) -> str:
+        return self.kernel.description if self.kernel is not None else "torch int4pack (bf16)"
+
     def __call__(
-        self, x: torch.Tensor, position: int, cache, capture_keys: torch.Tensor | None = None
+        self, x: torch.Tensor, position: int, cache, capture_keys: torch.Tensor | slice | None = None
     ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         """``x`` (1, hidden) float32, the input embedding of the token at ``position``; ``cache`` the
         answer's KV cache, extended by this token. Returns the last hidden state (1, hidden), after the
         final norm, and with ``capture_keys`` each layer's attention over those keys, (1, heads, len)."""
+        if self.kernel is not None:
+            return self._kernel_step(x, position, cache, capture_keys)
         H, KV, D = self.heads, self.kv_heads, self.head_dim
         hidden, half = x.shape[-1], D // 2
         cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
@@ -410,6 +468,53 @@ class DecodeStep:
             x = x + layer.down(F.silu(gate.float()) * up)
         return self.norm(x), rows
 
+    def _kernel_step(
+        self, x: torch.Tensor, position: int, cache, capture_keys: torch.Tensor | slice | None
+    ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """The whole step in one call of ``q4_decode_step``, on the cache's own buffers: each layer needs
+        ``make_room`` and ``advance`` (``model.lm.bevlm.PreallocatedLayer``, which BevLM's answers use)."""
+        assert self.kernel is not None and self._shape is not None
+        kv_layers = cache.layers
+        if not all(hasattr(layer, "make_room") for layer in kv_layers):
+            raise TypeError(
+                "the C decode step writes into preallocated KV layers (model.lm.bevlm.answer_cache)"
+            )
+        hidden, H = x.shape[-1], self.heads
+        cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
+        cos, sin = cos.reshape(-1).float().contiguous(), sin.reshape(-1).float().contiguous()
+        length = kv_layers[0].length
+        state = x.detach().float().reshape(hidden).clone()  # (hidden,): becomes the last hidden state
+        if capture_keys is None:
+            capture, rows = None, None
+        else:
+            capture = torch.arange(length + 1)[capture_keys]  # (n,) int64 key positions
+            rows = torch.empty(len(self.layers), 1, H, capture.numel())  # (layers, 1, heads, n)
+        library = self.kernel.library
+        scratch = torch.empty(int(library.q4_step_scratch(ctypes.byref(self._shape), length + 1)))
+        with self._lock:  # the structs carry this answer's cache pointers (a given-up worker may still run)
+            for struct, kv_layer in zip(self._structs, kv_layers, strict=True):
+                keys, values = kv_layer.make_room(1)  # (1, KV, capacity, D)
+                if keys.dtype != torch.float32 or keys.shape[0] != 1 or kv_layer.length != length:
+                    raise TypeError("the C decode step takes one answer's float32 KV buffers, all one length")
+                if not (keys.is_contiguous() and values.is_contiguous()):
+                    raise TypeError("the C decode step takes contiguous KV buffers")
+                struct.keys, struct.values, struct.capacity = (
+                    keys.data_ptr(),
+                    values.data_ptr(),
+                    keys.shape[2],
+                )
+            rc = library.q4_decode_step(
+                state.data_ptr(), ctypes.byref(self._shape), self._structs, len(self.layers), length,
+                cos.data_ptr(), sin.data_ptr(), 0 if capture is None else capture.data_ptr(),
+                0 if capture is None else capture.numel(), 0 if rows is None else rows.data_ptr(),
+                scratch.data_ptr(),
+            )  # fmt: skip
+        if rc != 0:
+            raise RuntimeError(f"{self.kernel.description} refused this step (model shape or cache room)")
+        for kv_layer in kv_layers:
+            kv_layer.advance(1)
+        return self.norm(state.view(1, hidden)), (None if rows is None else list(rows))
+
 
 @dataclass(frozen=True)
 class DecodeWeights:
@@ -431,6 +536,13 @@ class DecodeWeights:
     recheck_margin: float = RECHECK_MARGIN
     # Threads a fused step runs on, at most the caller's (see :data:`DECODE_THREADS`); None: the caller's.
     threads: int | None = DECODE_THREADS
+    # Why the fused step runs on torch's int4 kernel and not model.lm.q4_kernel's (None where it does).
+    why_no_kernel: str | None = None
+
+    @property
+    def kernel_name(self) -> str:
+        """What multiplies a decoded token's decoder weights."""
+        return self.step.kernel_name if self.step is not None else "torch int4pack (bf16), per layer"
 
 
 @contextmanager
@@ -448,7 +560,10 @@ def at_most_threads(n: int | None) -> Iterator[None]:
 
 
 def pack_for_decode(
-    model: PreTrainedModel, groups: Mapping[str, Int4Groups] | None = None, fused: bool = True
+    model: PreTrainedModel,
+    groups: Mapping[str, Int4Groups] | None = None,
+    fused: bool = True,
+    kernel: Q4Kernel | None = None,
 ) -> DecodeWeights:
     """The 4-bit decode path of ``model``: a :class:`DecodeStep` where its architecture allows and
     ``fused``; otherwise its decoder-layer linears swapped for :class:`PackedLinear`, in place. The LM
@@ -459,7 +574,8 @@ def pack_for_decode(
     file and the loaded weights disagree). Layers without an entry stay dense (no fused step then).
     With ``groups`` None every packable layer is quantized from its own weight
     (:meth:`Int4Groups.quantize`). The dense weights stay either way: prefill, scoring and gradients
-    use them."""
+    use them. ``kernel``: the fused step runs on the C kernel (``model.lm.q4_kernel``) instead of torch's
+    int4 one."""
     linears = [
         (name, module)
         for name, module in model.named_modules()
@@ -481,7 +597,7 @@ def pack_for_decode(
     if why_not is None and len(sources) < len(linears):
         why_not = f"{len(linears) - len(sources)} decoder linears have no 4-bit form"
     if why_not is None:
-        step = DecodeStep(model, sources)
+        step = DecodeStep(model, sources, kernel)
         return DecodeWeights(
             packed_linears=len(sources),
             dense_linears=0,
@@ -490,6 +606,7 @@ def pack_for_decode(
             source=source_kind,
             head=head,
             step=step,
+            recheck_margin=RECHECK_MARGIN if kernel is None else KERNEL_RECHECK_MARGIN,
         )
     packed = dense = 0
     bytes_per_token = added = 0
