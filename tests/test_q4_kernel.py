@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from transformers import DynamicCache, PreTrainedModel, Qwen2Config, Qwen2ForCausalLM
 
 from model.lm.bevlm import answer_cache
@@ -68,6 +70,24 @@ def test_gemv_is_the_float64_product_within_its_input_rounding(kernel, portable,
     b = Q4Matrix(portable, groups.q, groups.scale, groups.minimum)(x)
     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # the same integers, summed in another order
     assert not portable.vectorized
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.integers(1, 41),
+    groups=st.integers(1, 11),
+    seed=st.integers(0, 2**16),
+    magnitude=st.sampled_from([0.0, 1e-20, 1.0, 1e6]),
+)
+def test_gemv_on_any_shape_and_input_size_keeps_its_bound(kernel, rows, groups, seed, magnitude):
+    """Every row count (the 4-row blocks and the tail), odd and even group counts, all-zero inputs and
+    inputs near float32's ends of range."""
+    weights = random_groups(rows, 32 * groups, seed)
+    x = torch.randn(32 * groups, generator=torch.Generator().manual_seed(seed)) * magnitude
+    out = Q4Matrix(kernel, weights.q, weights.scale, weights.minimum)(x)
+    exact = weights.dequantize().double() @ x.double()
+    assert torch.isfinite(out).all()
+    assert ((out.double() - exact).abs() <= rounding_bound(weights, x) + 1e-30).all()
 
 
 def test_gemv_is_far_closer_to_fp32_than_the_bf16_kernel(kernel):
