@@ -292,7 +292,8 @@ def test_near_ties_are_decided_again_on_the_fp32_weights(tiny_pair):
         reference = fp32.answer(fp32.prefill(tokens), question, max_new_tokens=8, min_new_tokens=8)
         before = head.rechecks
         a = always.answer(always.prefill(tokens), question, max_new_tokens=8, min_new_tokens=8)
-        assert head.rechecks - before == len(a.token_ids) - 1  # every step after the question's prefill
+        # Every step; the question's own tokens too where the step takes several (the C kernel's).
+        assert head.rechecks - before == len(a.token_ids) - (0 if llm.decode.step.takes_many else 1)
         assert a.token_ids == reference.token_ids
         torch.testing.assert_close(a.attention, reference.attention, rtol=0, atol=1e-6)
         before = head.rechecks
@@ -559,8 +560,9 @@ def test_at_most_threads_lowers_and_restores_but_never_raises():
 
 
 def test_fused_steps_run_on_the_decode_threads_and_answer_as_on_the_callers(tiny_pair):
-    """A caller on two threads: every fused step runs on ``DecodeWeights.threads`` (one), the question's
-    prefill on two, and the answer is the one decoded on the caller's two threads throughout."""
+    """A caller on two threads: every fused step (with the C kernel the question's tokens too) runs on
+    ``DecodeWeights.threads`` (one), and the answer is the one decoded on the caller's two threads
+    throughout."""
     packed, _ = tiny_pair
     llm = packed.llm_info
     seen: list[int] = []
@@ -569,6 +571,8 @@ def test_fused_steps_run_on_the_decode_threads_and_answer_as_on_the_callers(tiny
     def spy(*args, **kwargs):
         seen.append(torch.get_num_threads())
         return step(*args, **kwargs)
+
+    spy.takes_many = step.takes_many
 
     def with_threads(threads: int | None) -> BevLM:
         torch.manual_seed(0)  # the fixture's projector and markers

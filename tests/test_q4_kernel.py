@@ -213,6 +213,27 @@ def test_a_kernel_step_is_the_fp32_model_on_the_same_weights(kernel, build):
                 torch.testing.assert_close(row, attention[0, :, -1:, capture][:, 0][None], rtol=0, atol=1e-3)
 
 
+@pytest.mark.parametrize("build", [tiny_llama, tiny_qwen2], ids=["llama", "qwen2"])
+def test_several_tokens_in_one_call_are_the_same_bits_as_one_at_a_time(kernel, build):
+    """A question's tokens in one call (each weight read once for all) against one call per token: the
+    same last state, the same keys and values in the cache, the same attention rows of the last token."""
+    model = build()
+    decode = pack_for_decode(model, kernel=kernel)
+    ids = torch.tensor([[5, 17, 33, 40]])
+    tokens = model.get_input_embeddings()(torch.tensor([[7, 99, 3, 12, 60]]))[0]  # (5, hidden)
+    capture = torch.tensor([0, 2, 3])  # keys every one of the single calls sees
+    with torch.no_grad():
+        caches = answer_cache(model.config, 2), answer_cache(model.config, 2)
+        for cache in caches:
+            model.model(input_ids=ids, cache=cache, use_cache=True)
+        together, rows_together = decode.step(tokens, ids.shape[1], caches[0], capture)
+        for i in range(tokens.shape[0]):
+            alone, rows_alone = decode.step(tokens[i : i + 1], ids.shape[1] + i, caches[1], capture)
+    assert torch.equal(together, alone) and all(map(torch.equal, rows_together, rows_alone))
+    for a, b in zip(caches[0].layers, caches[1].layers, strict=True):
+        assert a.length == b.length == 9 and torch.equal(a.keys, b.keys) and torch.equal(a.values, b.values)
+
+
 def test_a_kernel_step_needs_a_preallocated_cache(kernel):
     model = tiny_llama()
     decode = pack_for_decode(model, kernel=kernel)

@@ -68,6 +68,10 @@ SYSTEM_PROMPT = "You are a driving assistant. Answer questions about the scene a
 _QUESTION_SENTINEL = "\x00QUESTION\x00"
 _ANSWER_SENTINEL = "\x00ANSWER\x00"
 IGNORE_INDEX = -100  # label value of every token that is not part of an answer (HF convention)
+# Tokens the C kernel's step takes in one call in an answer (the question after a cached prefix); more
+# go to the fp32 matmuls. At 625 BEV tokens, one thread of the step against two of the fp32 path (beside
+# a training run): 13 tokens 83 against 150 ms, 32 tokens 177 against 206, 64 tokens 382 against 352.
+FUSED_MAX_TOKENS = 32
 
 
 class AnswerLoss(enum.Enum):
@@ -695,8 +699,13 @@ class BevLM(nn.Module):
         for _ in range(max_new_tokens):
             capture = AttentionCapture(self.num_layers, self._bev_positions) if capture_attention else None
             masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
-            fused = step is not None and embeds.shape[1] == 1
-            if fused:  # one token: the fused 4-bit step
+            # One token, or the question's few after a cached prefix where the step takes many (the C
+            # kernel's: each weight is read once for all of them, where the fp32 path reads 8 times the
+            # bytes); a whole prompt of hundreds goes to the fp32 matmuls, which are faster there.
+            fused = step is not None and (
+                embeds.shape[1] == 1 or (step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS)
+            )
+            if fused:  # the fused 4-bit step
                 with at_most_threads(self._decode_threads):
                     hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
                     logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
@@ -705,7 +714,7 @@ class BevLM(nn.Module):
                 if self._near_tie(logits):  # the bf16 rounding could have swapped it: redo on fp32
                     self._decode_head.rechecks += 1
                     for layer in cache.layers:
-                        layer.crop(-1)  # the fused step's keys and values of this token
+                        layer.crop(-embeds.shape[1])  # the fused step's keys and values of these tokens
                     fused = False
             if not fused:
                 positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]

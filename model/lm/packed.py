@@ -439,6 +439,8 @@ class DecodeStep:
         final norm, and with ``capture_keys`` each layer's attention over those keys, (1, heads, len)."""
         if self.kernel is not None:
             return self._kernel_step(x, position, cache, capture_keys)
+        if x.shape[-2] != 1:
+            raise ValueError("torch's fused step takes one token a call")
         H, KV, D = self.heads, self.kv_heads, self.head_dim
         hidden, half = x.shape[-1], D // 2
         cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
@@ -471,40 +473,40 @@ class DecodeStep:
     def _kernel_step(
         self, x: torch.Tensor, position: int, cache, capture_keys: torch.Tensor | slice | None
     ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
-        """The whole step in one call of ``q4_decode_step``, on the cache's own buffers: each layer needs
-        ``make_room`` and ``advance`` (``model.lm.bevlm.PreallocatedLayer``, which BevLM's answers use)."""
+        """``x`` (T, hidden): T consecutive tokens in one call of ``q4_decode_step``, on the cache's own
+        buffers (each layer needs ``make_room`` and ``advance``: ``model.lm.bevlm.PreallocatedLayer``,
+        which BevLM's answers use). The last token's state and attention rows are returned."""
         assert self.kernel is not None and self._shape is not None
         kv_layers = cache.layers
         if not all(hasattr(layer, "make_room") for layer in kv_layers):
-            raise TypeError(
-                "the C decode step writes into preallocated KV layers (model.lm.bevlm.answer_cache)"
-            )
-        hidden, H = x.shape[-1], self.heads
-        cos, sin = self.rotary(x, torch.tensor([[position]]))  # (1, 1, D) each
-        cos, sin = cos.reshape(-1).float().contiguous(), sin.reshape(-1).float().contiguous()
+            raise TypeError("the C decode step writes into preallocated KV layers (bevlm.answer_cache)")
+        tokens, hidden = x.shape[-2], x.shape[-1]
+        H = self.heads
+        positions = torch.arange(position, position + tokens)[None]  # (1, T)
+        cos, sin = self.rotary(x, positions)  # (1, T, D) each
+        cos, sin = cos[0].float().contiguous(), sin[0].float().contiguous()  # (T, D)
         length = kv_layers[0].length
-        state = x.detach().float().reshape(hidden).clone()  # (hidden,): becomes the last hidden state
+        state = x.detach().float().reshape(tokens, hidden).clone()  # (T, hidden): becomes the last states
         if capture_keys is None:
             capture, rows = None, None
         else:
-            capture = torch.arange(length + 1)[capture_keys]  # (n,) int64 key positions
+            capture = torch.arange(length + tokens)[capture_keys]  # (n,) int64 key positions
             rows = torch.empty(len(self.layers), 1, H, capture.numel())  # (layers, 1, heads, n)
         library = self.kernel.library
-        scratch = torch.empty(int(library.q4_step_scratch(ctypes.byref(self._shape), length + 1)))
+        scratch = torch.empty(
+            int(library.q4_step_scratch(ctypes.byref(self._shape), length + tokens, tokens))
+        )
         with self._lock:  # the structs carry this answer's cache pointers (a given-up worker may still run)
             for struct, kv_layer in zip(self._structs, kv_layers, strict=True):
-                keys, values = kv_layer.make_room(1)  # (1, KV, capacity, D)
+                keys, values = kv_layer.make_room(tokens)  # (1, KV, capacity, D)
                 if keys.dtype != torch.float32 or keys.shape[0] != 1 or kv_layer.length != length:
                     raise TypeError("the C decode step takes one answer's float32 KV buffers, all one length")
                 if not (keys.is_contiguous() and values.is_contiguous()):
                     raise TypeError("the C decode step takes contiguous KV buffers")
-                struct.keys, struct.values, struct.capacity = (
-                    keys.data_ptr(),
-                    values.data_ptr(),
-                    keys.shape[2],
-                )
+                struct.keys, struct.values = keys.data_ptr(), values.data_ptr()
+                struct.capacity = keys.shape[2]
             rc = library.q4_decode_step(
-                state.data_ptr(), ctypes.byref(self._shape), self._structs, len(self.layers), length,
+                state.data_ptr(), tokens, ctypes.byref(self._shape), self._structs, len(self.layers), length,
                 cos.data_ptr(), sin.data_ptr(), 0 if capture is None else capture.data_ptr(),
                 0 if capture is None else capture.numel(), 0 if rows is None else rows.data_ptr(),
                 scratch.data_ptr(),
@@ -512,8 +514,13 @@ class DecodeStep:
         if rc != 0:
             raise RuntimeError(f"{self.kernel.description} refused this step (model shape or cache room)")
         for kv_layer in kv_layers:
-            kv_layer.advance(1)
-        return self.norm(state.view(1, hidden)), (None if rows is None else list(rows))
+            kv_layer.advance(tokens)
+        return self.norm(state[-1:]), (None if rows is None else list(rows))
+
+    @property
+    def takes_many(self) -> bool:
+        """Whether one call takes several tokens (the C kernel's step; torch's takes one)."""
+        return self.kernel is not None
 
 
 @dataclass(frozen=True)

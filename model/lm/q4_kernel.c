@@ -23,6 +23,7 @@
 
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #if !defined(Q4_PORTABLE) && defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VNNI__)
@@ -151,23 +152,42 @@ static float row_portable(const uint8_t *q, const _Float16 *d, const _Float16 *m
     return total + minimums(m, sx, Gp);
 }
 
-/* out (N,) = W x for x (K,), W in the layout above with G_padded = Gp groups a row. Returns 0, or -1
-   when K is not a whole number of groups, is above MAX_K, or does not fit Gp. */
-int q4_gemv(const float *x, int64_t K, const uint8_t *q, const _Float16 *d, const _Float16 *m, int64_t N,
-            int64_t Gp, float *out) {
-    if (K <= 0 || K % GROUP != 0 || K > MAX_K || Gp % 2 != 0 || Gp < K / GROUP || Gp > K / GROUP + 1)
+/* out (T, N) = x W^T for T inputs x (T, K), W in the layout above with G_padded = Gp groups a row: a
+   block of rows is multiplied with every input while it is in the cache, so the weights are read from
+   memory once for all T, and each input's result is the one a call with that input alone gives, bit for
+   bit. Returns 0, or -1 when K is not a whole number of groups, is above MAX_K, does not fit Gp, or the
+   inputs' buffers cannot be allocated. */
+static int gemm(const float *x, int64_t T, int64_t K, const uint8_t *q, const _Float16 *d, const _Float16 *m,
+                int64_t N, int64_t Gp, float *out) {
+    if (T <= 0 || K <= 0 || K % GROUP != 0 || K > MAX_K || Gp % 2 != 0 || Gp < K / GROUP || Gp > K / GROUP + 1)
         return -1;
-    int8_t hi[MAX_K + GROUP] __attribute__((aligned(64)));
-    uint8_t lo[MAX_K + GROUP] __attribute__((aligned(64)));
-    float xs[MAX_G + 1], sx[MAX_G + 1];
-    prepare(x, K, Gp, hi, lo, xs, sx);
+    const int64_t bytes = Gp * GROUP;  // per input, for each of hi and lo
+    uint8_t *buffer = aligned_alloc(64, (size_t)(T * (2 * bytes + 2 * Gp * (int64_t)sizeof(float)) + 64) / 64 * 64);
+    if (buffer == NULL) return -1;
+    int8_t *hi = (int8_t *)buffer;
+    uint8_t *lo = buffer + T * bytes;
+    float *xs = (float *)(buffer + 2 * T * bytes), *sx = xs + T * Gp;
+    for (int64_t t = 0; t < T; t++) prepare(x + t * K, K, Gp, hi + t * bytes, lo + t * bytes, xs + t * Gp, sx + t * Gp);
     const int64_t row_bytes = Gp * 16;
     int64_t n = 0;
 #ifdef Q4_VNNI
-    for (; n + ROWS <= N; n += ROWS) rows_vnni(q + n * row_bytes, d + n * Gp, m + n * Gp, Gp, hi, lo, xs, sx, out + n);
+    for (; n + ROWS <= N; n += ROWS)
+        for (int64_t t = 0; t < T; t++)
+            rows_vnni(q + n * row_bytes, d + n * Gp, m + n * Gp, Gp, hi + t * bytes, lo + t * bytes, xs + t * Gp,
+                      sx + t * Gp, out + t * N + n);
 #endif
-    for (; n < N; n++) out[n] = row_portable(q + n * row_bytes, d + n * Gp, m + n * Gp, Gp, hi, lo, xs, sx);
+    for (; n < N; n++)
+        for (int64_t t = 0; t < T; t++)
+            out[t * N + n] = row_portable(q + n * row_bytes, d + n * Gp, m + n * Gp, Gp, hi + t * bytes,
+                                          lo + t * bytes, xs + t * Gp, sx + t * Gp);
+    free(buffer);
     return 0;
+}
+
+/* out (N,) = W x for one input x (K,); see gemm. */
+int q4_gemv(const float *x, int64_t K, const uint8_t *q, const _Float16 *d, const _Float16 *m, int64_t N,
+            int64_t Gp, float *out) {
+    return gemm(x, 1, K, q, d, m, N, Gp, out);
 }
 
 /* One matrix of a decoding step: (N, K) in the layout above, with its bias (N,) or NULL. */
@@ -179,10 +199,12 @@ typedef struct {
     int64_t N, K, Gp;
 } q4_matrix;
 
-static int matrix_gemv(const q4_matrix *w, const float *x, float *out) {
-    int rc = q4_gemv(x, w->K, w->q, w->d, w->m, w->N, w->Gp, out);
+/* out (T, N) = x W^T + bias for x (T, K). */
+static int matrix_gemm(const q4_matrix *w, const float *x, int64_t T, float *out) {
+    int rc = gemm(x, T, w->K, w->q, w->d, w->m, w->N, w->Gp, out);
     if (rc == 0 && w->bias != NULL)
-        for (int64_t n = 0; n < w->N; n++) out[n] += w->bias[n];
+        for (int64_t t = 0; t < T; t++)
+            for (int64_t n = 0; n < w->N; n++) out[t * w->N + n] += w->bias[n];
     return rc;
 }
 
@@ -194,31 +216,34 @@ static void rms_norm(const float *x, int64_t n, const float *weight, float eps, 
     for (int64_t i = 0; i < n; i++) out[i] = x[i] * inverse * weight[i];
 }
 
-/* The attention's input of one Llama layer: qkv (qkv.N,) = W_qkv rms_norm(x) + bias. scratch: K floats. */
-static int attention_input(const float *x, const float *norm, float eps, const q4_matrix *qkv, float *out,
-                       float *scratch) {
-    rms_norm(x, qkv->K, norm, eps, scratch);
-    return matrix_gemv(qkv, scratch, out);
+/* The attention's input of one Llama layer for T tokens: qkv (T, qkv.N) = rms_norm(x) W_qkv^T + bias.
+   scratch: T * K floats. */
+static int attention_input(const float *x, int64_t T, const float *norm, float eps, const q4_matrix *qkv,
+                           float *out, float *scratch) {
+    for (int64_t t = 0; t < T; t++) rms_norm(x + t * qkv->K, qkv->K, norm, eps, scratch + t * qkv->K);
+    return matrix_gemm(qkv, scratch, T, out);
 }
 
-/* The rest of one Llama layer, in place on the residual stream x (hidden,): x += W_o attended; then
-   x += W_down (silu(gate) * up), (gate, up) = W_gate_up rms_norm(x). scratch: 2 * intermediate + hidden
-   floats. */
-static int layer_output(float *x, const float *attended, const q4_matrix *o, const float *norm, float eps,
-                    const q4_matrix *gate_up, const q4_matrix *down, float *scratch) {
+/* The rest of one Llama layer, in place on the residual streams x (T, hidden): x += attended W_o^T; then
+   x += (silu(gate) * up) W_down^T, (gate, up) = rms_norm(x) W_gate_up^T. scratch: T * (hidden +
+   2 * intermediate) floats. */
+static int layer_output(float *x, int64_t T, const float *attended, const q4_matrix *o, const float *norm,
+                        float eps, const q4_matrix *gate_up, const q4_matrix *down, float *scratch) {
     const int64_t hidden = o->N, intermediate = down->K;
     if (gate_up->N != 2 * intermediate || gate_up->K != hidden || down->N != hidden) return -1;
-    float *h = scratch, *gu = scratch + hidden;
-    if (matrix_gemv(o, attended, h) != 0) return -1;
-    for (int64_t i = 0; i < hidden; i++) x[i] += h[i];
-    rms_norm(x, hidden, norm, eps, h);
-    if (matrix_gemv(gate_up, h, gu) != 0) return -1;
-    for (int64_t i = 0; i < intermediate; i++) {
-        const float g = gu[i];
-        gu[i] = g / (1.0f + expf(-g)) * gu[intermediate + i];
+    float *h = scratch, *gu = scratch + T * hidden;
+    if (matrix_gemm(o, attended, T, h) != 0) return -1;
+    for (int64_t i = 0; i < T * hidden; i++) x[i] += h[i];
+    for (int64_t t = 0; t < T; t++) rms_norm(x + t * hidden, hidden, norm, eps, h + t * hidden);
+    if (matrix_gemm(gate_up, h, T, gu) != 0) return -1;
+    for (int64_t t = 0; t < T; t++) {
+        float *g = gu + t * 2 * intermediate;
+        for (int64_t i = 0; i < intermediate; i++) g[i] = g[i] / (1.0f + expf(-g[i])) * g[intermediate + i];
+        // down reads the gated halves packed one token after another
+        memmove(gu + t * intermediate, g, intermediate * sizeof(float));
     }
-    if (matrix_gemv(down, gu, h) != 0) return -1;
-    for (int64_t i = 0; i < hidden; i++) x[i] += h[i];
+    if (matrix_gemm(down, gu, T, h) != 0) return -1;
+    for (int64_t i = 0; i < T * hidden; i++) x[i] += h[i];
     return 0;
 }
 
@@ -240,10 +265,12 @@ typedef struct {
     float scaling;  // of the attention scores (head_dim^-0.5)
 } q4_shape;
 
-/* Floats of scratch a step needs with `keys` cached keys (the new token's included). */
-int64_t q4_step_scratch(const q4_shape *s, int64_t keys) {
-    return (s->heads + 2 * s->kv_heads) * s->head_dim + s->heads * s->head_dim + keys + 2 * s->hidden +
-           2 * s->intermediate;
+/* Floats of scratch a step of `tokens` tokens needs with `keys` keys cached after it. */
+int64_t q4_step_scratch(const q4_shape *s, int64_t keys, int64_t tokens) {
+    const int64_t widest = s->hidden > s->intermediate ? s->hidden : s->intermediate;
+    return tokens * ((s->heads + 2 * s->kv_heads) * s->head_dim + s->heads * s->head_dim + s->hidden +
+                     2 * s->intermediate + widest) +
+           keys;
 }
 
 /* HF's rotary: v * cos + rotate_half(v) * sin, rotate_half(v) = (-v[half:], v[:half]). */
@@ -274,55 +301,63 @@ static float dot(const float *a, const float *b, int64_t n) {
     return total;
 }
 
-/* x (hidden,): the token's input embedding, replaced by its last hidden state before the final norm.
-   `length`: positions already cached; the token's key and value go to position `length` of every
-   layer's buffers (the caller checked the room). cos, sin (head_dim,): the token's rotary. With
-   n_capture > 0, rows (layers, heads, n_capture) gets each head's attention at the positions `capture`. */
-int q4_decode_step(float *x, const q4_shape *s, const q4_layer *layers, int64_t n_layers, int64_t length,
-                   const float *cos, const float *sin, const int64_t *capture, int64_t n_capture, float *rows,
-                   float *scratch) {
-    const int64_t H = s->heads, KV = s->kv_heads, D = s->head_dim, L = length + 1;
-    if (H % KV != 0 || D % 2 != 0) return -1;
-    float *qkv = scratch, *attended = qkv + (H + 2 * KV) * D, *scores = attended + H * D;
-    float *rest = scores + L;  // 2 * hidden + 2 * intermediate: the norms' and the MLP's
+/* x (T, hidden): T consecutive tokens' input embeddings, replaced by their last hidden states before the
+   final norm. `length`: positions already cached; token t's key and value go to position length + t of
+   every layer's buffers (the caller checked the room) and it attends to the keys up to its own. cos, sin
+   (T, head_dim): the tokens' rotary. With n_capture > 0, rows (layers, heads, n_capture) gets the last
+   token's attention of each head at the positions `capture`. Each token's result is the one T steps of
+   one token give, bit for bit. */
+int q4_decode_step(float *x, int64_t T, const q4_shape *s, const q4_layer *layers, int64_t n_layers,
+                   int64_t length, const float *cos, const float *sin, const int64_t *capture, int64_t n_capture,
+                   float *rows, float *scratch) {
+    const int64_t H = s->heads, KV = s->kv_heads, D = s->head_dim, L = length + T, width = (H + 2 * KV) * D;
+    if (T <= 0 || H % KV != 0 || D % 2 != 0) return -1;
+    float *qkv = scratch, *attended = qkv + T * width, *rest = attended + T * H * D;
+    float *scores = rest + T * (s->hidden + 2 * s->intermediate + (s->hidden > s->intermediate ? s->hidden : s->intermediate));
     for (int64_t l = 0; l < n_layers; l++) {
         const q4_layer *ly = layers + l;
         if (ly->capacity < L) return -1;
-        if (attention_input(x, ly->input_norm, ly->eps, &ly->qkv, qkv, rest) != 0) return -1;
-        float *q = qkv, *k = qkv + H * D, *v = qkv + (H + KV) * D;
-        for (int64_t h = 0; h < H; h++) rotate(q + h * D, D, cos, sin);
-        for (int64_t g = 0; g < KV; g++) {
-            rotate(k + g * D, D, cos, sin);
-            memcpy(ly->keys + (g * ly->capacity + length) * D, k + g * D, D * sizeof(float));
-            memcpy(ly->values + (g * ly->capacity + length) * D, v + g * D, D * sizeof(float));
+        if (attention_input(x, T, ly->input_norm, ly->eps, &ly->qkv, qkv, rest) != 0) return -1;
+        for (int64_t t = 0; t < T; t++) {
+            float *q = qkv + t * width, *k = q + H * D, *v = q + (H + KV) * D;
+            const float *c = cos + t * D, *sn = sin + t * D;
+            for (int64_t h = 0; h < H; h++) rotate(q + h * D, D, c, sn);
+            for (int64_t g = 0; g < KV; g++) {
+                rotate(k + g * D, D, c, sn);
+                memcpy(ly->keys + (g * ly->capacity + length + t) * D, k + g * D, D * sizeof(float));
+                memcpy(ly->values + (g * ly->capacity + length + t) * D, v + g * D, D * sizeof(float));
+            }
         }
-        for (int64_t h = 0; h < H; h++) {
-            const int64_t g = h / (H / KV);  // the key head this query head shares (GQA)
-            const float *keys = ly->keys + g * ly->capacity * D, *values = ly->values + g * ly->capacity * D;
-            const float *qh = q + h * D;
-            float top = -INFINITY;
-            for (int64_t j = 0; j < L; j++) {
-                scores[j] = dot(qh, keys + j * D, D) * s->scaling;
-                top = scores[j] > top ? scores[j] : top;
+        for (int64_t t = 0; t < T; t++) {
+            const int64_t seen = length + t + 1;  // causal: the keys up to this token's own
+            for (int64_t h = 0; h < H; h++) {
+                const int64_t g = h / (H / KV);  // the key head this query head shares (GQA)
+                const float *keys = ly->keys + g * ly->capacity * D, *values = ly->values + g * ly->capacity * D;
+                const float *qh = qkv + t * width + h * D;
+                float top = -INFINITY;
+                for (int64_t j = 0; j < seen; j++) {
+                    scores[j] = dot(qh, keys + j * D, D) * s->scaling;
+                    top = scores[j] > top ? scores[j] : top;
+                }
+                float total = 0.0f;
+                for (int64_t j = 0; j < seen; j++) {
+                    scores[j] = expf(scores[j] - top);
+                    total += scores[j];
+                }
+                const float inverse = 1.0f / total;
+                float *out = attended + (t * H + h) * D;
+                for (int64_t i = 0; i < D; i++) out[i] = 0.0f;
+                for (int64_t j = 0; j < seen; j++) {
+                    const float w = scores[j] * inverse;
+                    scores[j] = w;
+                    const float *vj = values + j * D;
+                    for (int64_t i = 0; i < D; i++) out[i] += w * vj[i];
+                }
+                if (n_capture > 0 && t == T - 1)
+                    for (int64_t c = 0; c < n_capture; c++) rows[(l * H + h) * n_capture + c] = scores[capture[c]];
             }
-            float total = 0.0f;
-            for (int64_t j = 0; j < L; j++) {
-                scores[j] = expf(scores[j] - top);
-                total += scores[j];
-            }
-            const float inverse = 1.0f / total;
-            float *out = attended + h * D;
-            for (int64_t i = 0; i < D; i++) out[i] = 0.0f;
-            for (int64_t j = 0; j < L; j++) {
-                const float w = scores[j] * inverse;
-                scores[j] = w;
-                const float *vj = values + j * D;
-                for (int64_t i = 0; i < D; i++) out[i] += w * vj[i];
-            }
-            if (n_capture > 0)
-                for (int64_t c = 0; c < n_capture; c++) rows[(l * H + h) * n_capture + c] = scores[capture[c]];
         }
-        if (layer_output(x, attended, &ly->o, ly->post_norm, ly->eps, &ly->gate_up, &ly->down, rest) != 0)
+        if (layer_output(x, T, attended, &ly->o, ly->post_norm, ly->eps, &ly->gate_up, &ly->down, rest) != 0)
             return -1;
     }
     return 0;

@@ -152,11 +152,12 @@ def load_q4_kernel(cache_dir: Path, portable: bool = False) -> Q4Kernel:
     library.q4_gemv.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     library.q4_gemv.argtypes += [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p]
     library.q4_step_scratch.restype = ctypes.c_int64
-    library.q4_step_scratch.argtypes = [ctypes.POINTER(Q4Shape), ctypes.c_int64]
+    library.q4_step_scratch.argtypes = [ctypes.POINTER(Q4Shape), ctypes.c_int64, ctypes.c_int64]
     library.q4_decode_step.restype = ctypes.c_int
     library.q4_decode_step.argtypes = [
-        ctypes.c_void_p, ctypes.POINTER(Q4Shape), ctypes.POINTER(Q4Layer), ctypes.c_int64, ctypes.c_int64,
-        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+        ctypes.c_void_p, ctypes.c_int64, ctypes.POINTER(Q4Shape), ctypes.POINTER(Q4Layer), ctypes.c_int64,
+        ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
+        ctypes.c_void_p,
     ]  # fmt: skip
     if library.q4_group_size() != GROUP_SIZE:
         raise KernelUnavailable(f"{path.name}: group size {library.q4_group_size()}, expected {GROUP_SIZE}")
