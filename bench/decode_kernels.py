@@ -1,14 +1,17 @@
-"""torch's CPU kernels for one decoded token, side by side: SmolLM2-135M's 120 decoder-layer linear calls
-of a fused step (q/k/v and gate/up stacked, as ``model.lm.packed.DecodeStep`` calls them) at one token,
-in each weight form torch can multiply on a CPU, and the step's attention over a 660-key cache in each
-way torch can compute it; prints one JSON object of milliseconds per step (medians).
+"""CPU kernels for one decoded token, side by side: SmolLM2-135M's 120 decoder-layer linear calls of a
+fused step (q/k/v and gate/up stacked, as ``model.lm.packed.DecodeStep`` holds them) at one token, in
+the C kernel's form and each weight form torch can multiply on a CPU, and the step's attention over a
+660-key cache in each way torch can compute it; prints one JSON object of milliseconds per step
+(medians).
 
     python bench/decode_kernels.py [--threads 1] [--repeats 15]
 
 Random weights and inputs of SmolLM2's shapes: the time depends on the shapes and the form, not the
 values. What it answers is whether another weight form or attention call would make the step faster
-than the int4 kernel and the two ``bmm``s the fused step uses. Every form reads its own copy of the
-weights, in turn, so each timing streams its weights from memory as decoding does.
+than the C kernel the fused step uses (``model/lm/q4_kernel.c``, which does the step's attention
+itself too) or torch's int4 kernel and two ``bmm``s, which it uses without a C compiler. Every form
+reads its own copy of the weights, in turn, so each timing streams its weights from memory as decoding
+does.
 """
 
 from __future__ import annotations
@@ -31,7 +34,9 @@ import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from model.lm.llm import default_cache_dir  # noqa: E402
 from model.lm.packed import Int4Groups, PackedMatrix  # noqa: E402
+from model.lm.q4_kernel import KernelUnavailable, Q4Matrix, load_q4_kernel  # noqa: E402
 
 LAYERS = 30
 # (N, K) of the stacked qkv, o, stacked gate/up and down of one SmolLM2-135M layer.
@@ -69,8 +74,15 @@ def linear_forms(weights: list[torch.Tensor]) -> dict[str, Callable[[], object]]
     forms["fp32"] = run([lambda x, w=w: F.linear(x, w) for w in weights], ks)
     bf16 = [w.bfloat16() for w in weights]
     forms["bf16_dense"] = run([lambda x, w=w: F.linear(x, w) for w in bf16], ks, lambda x: x.bfloat16())
-    packed = [PackedMatrix.of([_linear(w)], [Int4Groups.quantize(w)]) for w in weights]  # the fused step's
-    forms["int4pack (default)"] = run(packed, ks)
+    groups = [Int4Groups.quantize(w) for w in weights]
+    packed = [PackedMatrix.of([_linear(w)], [g]) for w, g in zip(weights, groups, strict=True)]
+    forms["int4pack (torch, without a C compiler)"] = run(packed, ks)
+    try:  # the default fused step's kernel (model/lm/q4_kernel.c), one product a call here
+        kernel = load_q4_kernel(default_cache_dir() / "kernels")
+        q4 = [Q4Matrix(kernel, g.q, g.scale, g.minimum) for g in groups]
+        forms["q4_kernel (default)"] = run([lambda x, m=m: m(x[0]) for m in q4], ks)
+    except KernelUnavailable:
+        pass
     rows = []  # per-row int8: (q (N, K) int8, scale (N,) float32)
     for w in weights:
         scale = w.abs().amax(1) / 127
@@ -118,7 +130,7 @@ def attention_forms() -> dict[str, Callable[[], object]]:
     values = [torch.randn(1, KV_HEADS, CAPACITY, HEAD_DIM) for _ in range(LAYERS)]
     q = torch.randn(KV_HEADS, GROUP, HEAD_DIM)
 
-    def bmm_default():  # DecodeStep's
+    def bmm_default():  # DecodeStep's on torch's int4 kernel
         for k, v in zip(keys, values, strict=True):
             weights = torch.softmax(q @ k[0, :, :KEYS].transpose(1, 2), dim=-1)
             weights @ v[0, :, :KEYS]

@@ -610,7 +610,7 @@ def test_decode_kernels_bench_times_every_form(tmp_path):
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout)
     linears, attention = out["linears_ms_per_step"], out["attention_ms_per_step"]
-    assert {"fp32", "int4pack (default)", "int8_weight_only"} <= set(linears)
+    assert {"fp32", "q4_kernel (default)", "int4pack (torch, without a C compiler)"} <= set(linears)
     assert {"bmm (default)", "sdpa_gqa"} <= set(attention)
     assert all(ms > 0 for ms in [*linears.values(), *attention.values()])
     assert out["threads"] == 1
