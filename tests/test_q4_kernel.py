@@ -106,7 +106,7 @@ def test_refusals(kernel):
     groups = random_groups(16, 64, seed=0)
     with pytest.raises(ValueError, match="whole groups"):
         Q4Matrix(kernel, groups.q[:, :48], groups.scale[:, :1], groups.minimum[:, :1])
-    too_wide = random_groups(16, 32 * 513, seed=0)
+    too_wide = random_groups(4, 32 * 2049, seed=0)
     with pytest.raises(ValueError, match="whole groups"):
         Q4Matrix(kernel, too_wide.q, too_wide.scale, too_wide.minimum)
 
@@ -232,6 +232,18 @@ def test_several_tokens_in_one_call_are_the_same_bits_as_one_at_a_time(kernel, b
     assert torch.equal(together, alone) and all(map(torch.equal, rows_together, rows_alone))
     for a, b in zip(caches[0].layers, caches[1].layers, strict=True):
         assert a.length == b.length == 9 and torch.equal(a.keys, b.keys) and torch.equal(a.values, b.values)
+
+
+def test_a_model_the_kernel_cannot_hold_decodes_on_torchs_int4(kernel, monkeypatch):
+    import model.lm.packed as packed
+
+    def refuse(*args, **kwargs):
+        raise ValueError("K = 70000: the kernel takes whole groups of 32 up to 65536")
+
+    monkeypatch.setattr(packed, "Q4Matrix", refuse)
+    decode = pack_for_decode(tiny_llama(), kernel=kernel)
+    assert decode.step is not None and decode.step.kernel is None
+    assert "up to 65536" in decode.why_no_kernel and decode.kernel_name == "torch int4pack (bf16)"
 
 
 def test_a_kernel_step_needs_a_preallocated_cache(kernel):

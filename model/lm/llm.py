@@ -137,7 +137,7 @@ def load_llm(spec: LlmSpec) -> LoadedLlm:
             why_not = str(e)
             log.warning("4-bit decoding on torch's int4 kernel: %s", why_not)
     decode = pack_for_decode(loaded.model, groups, kernel=kernel)
-    return replace(loaded, decode=replace(decode, why_no_kernel=why_not))
+    return replace(loaded, decode=replace(decode, why_no_kernel=decode.why_no_kernel or why_not))
 
 
 def llm_spec_from_arg(text: str, packed: bool = False) -> LlmSpec:

@@ -604,7 +604,13 @@ def pack_for_decode(
     if why_not is None and len(sources) < len(linears):
         why_not = f"{len(linears) - len(sources)} decoder linears have no 4-bit form"
     if why_not is None:
-        step = DecodeStep(model, sources, kernel)
+        why_no_kernel = None
+        try:
+            step = DecodeStep(model, sources, kernel)
+        except ValueError as e:  # a shape the C kernel does not take: torch's int4 kernel decodes
+            if kernel is None:
+                raise
+            step, why_no_kernel = DecodeStep(model, sources), f"{kernel.description}: {e}"
         return DecodeWeights(
             packed_linears=len(sources),
             dense_linears=0,
@@ -613,7 +619,8 @@ def pack_for_decode(
             source=source_kind,
             head=head,
             step=step,
-            recheck_margin=RECHECK_MARGIN if kernel is None else KERNEL_RECHECK_MARGIN,
+            recheck_margin=KERNEL_RECHECK_MARGIN if step.kernel is not None else RECHECK_MARGIN,
+            why_no_kernel=why_no_kernel,
         )
     packed = dense = 0
     bytes_per_token = added = 0

@@ -32,7 +32,7 @@
 #endif
 
 #define GROUP 32
-#define MAX_K 16384
+#define MAX_K 65536  // the widest matrix input (7B-class MLPs have 14336-18944); bounds a stack array
 #define MAX_G (MAX_K / GROUP)
 #define X_LIMIT 16383.0f
 
