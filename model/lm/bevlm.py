@@ -696,50 +696,60 @@ class BevLM(nn.Module):
         rows: list[torch.Tensor] = []
         finished = False
         step = self._decode_step
-        for _ in range(max_new_tokens):
-            capture = AttentionCapture(self.num_layers, self._bev_positions) if capture_attention else None
-            masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
-            # One token, or the question's few after a cached prefix where the step takes many (the C
-            # kernel's: each weight is read once for all of them, where the fp32 path reads 8 times the
-            # bytes); a whole prompt of hundreds goes to the fp32 matmuls, which are faster there.
-            fused = step is not None and (
-                embeds.shape[1] == 1 or (step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS)
-            )
-            if fused:  # the fused 4-bit step
-                with at_most_threads(self._decode_threads):
-                    hidden, rows_by_layer = step(embeds[0], start, cache, capture.keys if capture else None)
-                    logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
+        # Where the C kernel's step takes the question too (after a cached prefix), the whole answer runs on
+        # the decode threads: torch lowering and raising its thread count around every step cost more than
+        # the step (11.5 against 18-26 ms a step, 3.5 against 5.5 ms for the head, caller on two threads).
+        takes_all = step is not None and step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS
+        whole = self._decode_threads if takes_all else None
+        with at_most_threads(whole):
+            for _ in range(max_new_tokens):
+                capture = (
+                    AttentionCapture(self.num_layers, self._bev_positions) if capture_attention else None
+                )
+                masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
+                # One token, or the question's few after a cached prefix where the step takes many (the C
+                # kernel's: each weight is read once for all of them, where the fp32 path reads 8 times the
+                # bytes); a whole prompt of hundreds goes to the fp32 matmuls, which are faster there.
+                fused = step is not None and (
+                    embeds.shape[1] == 1 or (step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS)
+                )
+                if fused:  # the fused 4-bit step
+                    with at_most_threads(self._decode_threads):
+                        hidden, rows_by_layer = step(
+                            embeds[0], start, cache, capture.keys if capture else None
+                        )
+                        logits = self._decode_head.logits(hidden[0], masked)  # (V,) the fp32 head's choice
+                    if capture is not None:
+                        capture.rows = rows_by_layer
+                    if self._near_tie(logits):  # the bf16 rounding could have swapped it: redo on fp32
+                        self._decode_head.rechecks += 1
+                        for layer in cache.layers:
+                            layer.crop(-embeds.shape[1])  # the fused step's keys and values of these tokens
+                        fused = False
+                if not fused:
+                    positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]
+                    hidden = self.llm.model(
+                        inputs_embeds=embeds,
+                        position_ids=positions,
+                        cache=cache,
+                        use_cache=True,
+                        bev_capture=capture,
+                    ).last_hidden_state[:, -1]  # (1, hidden)
+                    if self._decode_head is not None:  # per-layer packed linears: the fp32 head's choice
+                        logits = self._decode_head.logits(hidden[0], masked)  # (V,)
+                    else:
+                        logits = head(hidden)[0].float()  # (V,)
+                        logits[masked] = float("-inf")
+                start += embeds.shape[1]
+                next_id = int(torch.argmax(logits))
+                if next_id in self._stop_ids:
+                    finished = True
+                    break
+                token_ids.append(next_id)
+                logprob += float(torch.log_softmax(logits, dim=-1)[next_id])
                 if capture is not None:
-                    capture.rows = rows_by_layer
-                if self._near_tie(logits):  # the bf16 rounding could have swapped it: redo on fp32
-                    self._decode_head.rechecks += 1
-                    for layer in cache.layers:
-                        layer.crop(-embeds.shape[1])  # the fused step's keys and values of these tokens
-                    fused = False
-            if not fused:
-                positions = torch.arange(start, start + embeds.shape[1], device=self._device)[None]
-                hidden = self.llm.model(
-                    inputs_embeds=embeds,
-                    position_ids=positions,
-                    cache=cache,
-                    use_cache=True,
-                    bev_capture=capture,
-                ).last_hidden_state[:, -1]  # (1, hidden)
-                if self._decode_head is not None:  # per-layer packed linears: the fp32 head's choice
-                    logits = self._decode_head.logits(hidden[0], masked)  # (V,)
-                else:
-                    logits = head(hidden)[0].float()  # (V,)
-                    logits[masked] = float("-inf")
-            start += embeds.shape[1]
-            next_id = int(torch.argmax(logits))
-            if next_id in self._stop_ids:
-                finished = True
-                break
-            token_ids.append(next_id)
-            logprob += float(torch.log_softmax(logits, dim=-1)[next_id])
-            if capture is not None:
-                rows.append(capture.stacked()[0])  # (layers, heads, N)
-            embeds = self._embed(torch.tensor([[next_id]], device=self._device))
+                    rows.append(capture.stacked()[0])  # (layers, heads, N)
+                embeds = self._embed(torch.tensor([[next_id]], device=self._device))
 
         attention = None
         if capture_attention:
