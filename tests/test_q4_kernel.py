@@ -9,11 +9,12 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from transformers import DynamicCache, PreTrainedModel, Qwen2Config, Qwen2ForCausalLM
+from test_packed_decode import tiny_llama, tiny_qwen2
+from transformers import DynamicCache
 
 from model.lm.bevlm import answer_cache
 from model.lm.llm import TinySpec, default_cache_dir, load_llm
-from model.lm.packed import FUSED_LINEARS, KERNEL_RECHECK_MARGIN, DecodeStep, Int4Groups, pack_for_decode
+from model.lm.packed import KERNEL_RECHECK_MARGIN, DecodeStep, Int4Groups, pack_for_decode
 from model.lm.q4_kernel import KernelUnavailable, Q4Kernel, Q4Matrix, load_q4_kernel
 
 X_LIMIT = 16383  # the kernel's integer range for an input
@@ -140,30 +141,6 @@ def test_a_machine_without_the_kernel_decodes_on_torchs_int4(tmp_path, monkeypat
     assert on.decode.recheck_margin == KERNEL_RECHECK_MARGIN
     off = load_llm(TinySpec(packed=True, c_kernel=False))
     assert off.decode.step.kernel is None and "c_kernel=False" in off.decode.why_no_kernel
-
-
-def tiny_llama() -> PreTrainedModel:
-    return load_llm(TinySpec()).model
-
-
-def tiny_qwen2() -> PreTrainedModel:
-    """Qwen2: q, k and v carry biases, which the kernel adds."""
-    config = Qwen2Config(
-        vocab_size=128,
-        hidden_size=64,
-        intermediate_size=128,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        attn_implementation="sdpa",
-    )
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = Qwen2ForCausalLM(config)
-        for layer in model.model.layers:
-            for name in FUSED_LINEARS[:3]:
-                layer.get_submodule(name).bias.data.normal_()
-    return model.eval().requires_grad_(False)
 
 
 def close(a: torch.Tensor, b: torch.Tensor) -> None:

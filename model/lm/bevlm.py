@@ -696,10 +696,17 @@ class BevLM(nn.Module):
         rows: list[torch.Tensor] = []
         finished = False
         step = self._decode_step
+
         # Where the C kernel's step takes the question too (after a cached prefix), the whole answer runs on
         # the decode threads: torch lowering and raising its thread count around every step cost more than
         # the step (11.5 against 18-26 ms a step, 3.5 against 5.5 ms for the head, caller on two threads).
-        takes_all = step is not None and step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS
+        def fused_takes(tokens: int) -> bool:
+            # One token, or the question's few after a cached prefix where the step takes many (the C
+            # kernel's: each weight is read once for all of them, where the fp32 path reads 8 times the
+            # bytes); a whole prompt of hundreds goes to the fp32 matmuls, which are faster there.
+            return step is not None and (tokens == 1 or (step.takes_many and tokens <= FUSED_MAX_TOKENS))
+
+        takes_all = step is not None and step.takes_many and fused_takes(embeds.shape[1])
         whole = self._decode_threads if takes_all else None
         with at_most_threads(whole):
             for _ in range(max_new_tokens):
@@ -707,12 +714,7 @@ class BevLM(nn.Module):
                     AttentionCapture(self.num_layers, self._bev_positions) if capture_attention else None
                 )
                 masked = self._banned_ids + (list(self._stop_ids) if len(token_ids) < min_new_tokens else [])
-                # One token, or the question's few after a cached prefix where the step takes many (the C
-                # kernel's: each weight is read once for all of them, where the fp32 path reads 8 times the
-                # bytes); a whole prompt of hundreds goes to the fp32 matmuls, which are faster there.
-                fused = step is not None and (
-                    embeds.shape[1] == 1 or (step.takes_many and embeds.shape[1] <= FUSED_MAX_TOKENS)
-                )
+                fused = fused_takes(embeds.shape[1])
                 if fused:  # the fused 4-bit step
                     with at_most_threads(self._decode_threads):
                         hidden, rows_by_layer = step(

@@ -59,9 +59,9 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import PreTrainedModel
 
-from model.lm.q4_kernel import Q4Kernel, Q4Layer, Q4Matrix, Q4Shape
+# GROUP_SIZE: weights per scale and zero (minimum), along K: GGUF's Q4_1 block, for both kernels.
+from model.lm.q4_kernel import GROUP_SIZE, Q4Kernel, Q4Layer, Q4Matrix, Q4Shape
 
-GROUP_SIZE = 32  # weights per scale and zero, along K (GGUF's Q4_1 block)
 # Calls with more tokens than this use the dense weights (see the module docstring).
 DECODE_MAX_TOKENS = 8
 # The kernel's layout packs N in blocks of 16 rows (a full block is 32 or 64, by CPU).

@@ -265,12 +265,16 @@ typedef struct {
     float scaling;  // of the attention scores (head_dim^-0.5)
 } q4_shape;
 
-/* Floats of scratch a step of `tokens` tokens needs with `keys` keys cached after it. */
-int64_t q4_step_scratch(const q4_shape *s, int64_t keys, int64_t tokens) {
+/* Floats a step of T tokens needs for the norms and the MLP (attention_input, layer_output), per token. */
+static int64_t rest_floats(const q4_shape *s) {
     const int64_t widest = s->hidden > s->intermediate ? s->hidden : s->intermediate;
-    return tokens * ((s->heads + 2 * s->kv_heads) * s->head_dim + s->heads * s->head_dim + s->hidden +
-                     2 * s->intermediate + widest) +
-           keys;
+    return s->hidden + 2 * s->intermediate + widest;
+}
+
+/* Floats of scratch a step of `tokens` tokens needs with `keys` keys cached after it: q/k/v, the
+   attended values, the norms' and MLP's, and one head's scores. */
+int64_t q4_step_scratch(const q4_shape *s, int64_t keys, int64_t tokens) {
+    return tokens * ((s->heads + 2 * s->kv_heads) * s->head_dim + s->heads * s->head_dim + rest_floats(s)) + keys;
 }
 
 /* HF's rotary: v * cos + rotate_half(v) * sin, rotate_half(v) = (-v[half:], v[:half]). */
@@ -313,7 +317,7 @@ int q4_decode_step(float *x, int64_t T, const q4_shape *s, const q4_layer *layer
     const int64_t H = s->heads, KV = s->kv_heads, D = s->head_dim, L = length + T, width = (H + 2 * KV) * D;
     if (T <= 0 || H % KV != 0 || D % 2 != 0) return -1;
     float *qkv = scratch, *attended = qkv + T * width, *rest = attended + T * H * D;
-    float *scores = rest + T * (s->hidden + 2 * s->intermediate + (s->hidden > s->intermediate ? s->hidden : s->intermediate));
+    float *scores = rest + T * rest_floats(s);
     for (int64_t l = 0; l < n_layers; l++) {
         const q4_layer *ly = layers + l;
         if (ly->capacity < L) return -1;

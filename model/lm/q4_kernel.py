@@ -225,8 +225,3 @@ class Q4Matrix:
         if rc != 0:
             raise ValueError(f"q4_gemv refused a ({self.shape[0]}, {self.shape[1]}) call")
         return out if self.bias is None else out + self.bias
-
-
-def exactly_half(t: torch.Tensor) -> bool:
-    """Whether float16 holds every value of ``t`` exactly (Q4_1's own scales do: the file stores them so)."""
-    return bool(torch.equal(t.to(torch.float16).float(), t.float()))
